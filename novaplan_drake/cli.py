@@ -1,0 +1,131 @@
+"""The `novaplan` command line.
+
+    novaplan demo pick-place [--headless] [--seed N] [--record F] [--json]
+    novaplan bench station [--json]
+    novaplan station run --scenario-file F --scenario-name N
+
+Every subcommand that produces a result prints it as one JSON object on the
+last line with --json, so scripts and benchmarks can read it.
+"""
+
+import argparse
+import json
+import logging
+import sys
+
+
+def _add_scenario_arguments(parser, default_name):
+    parser.add_argument("--scenario-file", default="scenarios.yaml",
+                        help="a scenario YAML file, or a file name in the "
+                             "project's diagrams/ folder")
+    parser.add_argument("--scenario-name", default=default_name,
+                        help="the named scenario in the file")
+    parser.add_argument("--scenario-text", default="{}",
+                        help="YAML overrides applied after the file, e.g. "
+                             "'{random_seed: 3}'")
+
+
+def _print_result(result: dict, as_json: bool):
+    if as_json:
+        print(json.dumps(result, sort_keys=True))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+
+
+def _demo_pick_place(args) -> int:
+    from novaplan_drake.demos.pick_place import main_pick_place
+    result = main_pick_place(scenario_file=args.scenario_file,
+                             scenario_name=args.scenario_name,
+                             scenario_text=args.scenario_text,
+                             seed=args.seed, headless=args.headless,
+                             record=args.record)
+    _print_result(result.as_dict(), args.json)
+    return 0 if result.success else 1
+
+
+def _bench_station(args) -> int:
+    from novaplan_drake.bench.station import run_station_benchmark
+    result = run_station_benchmark(scenario_file=args.scenario_file,
+                                   scenario_name=args.scenario_name,
+                                   scenario_text=args.scenario_text,
+                                   seed=args.seed)
+    _print_result(result, args.json)
+    return 0
+
+
+def _station_run(args) -> int:
+    from novaplan_drake.station_runner import run_station
+    result = run_station(scenario_file=args.scenario_file,
+                         scenario_name=args.scenario_name,
+                         scenario_text=args.scenario_text,
+                         graphviz=args.graphviz)
+    _print_result(result, args.json)
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="novaplan",
+        description="NovaPlan and NovaFlow as one Drake systems diagram.")
+    parser.add_argument("--log-level", default="WARNING",
+                        help="Python logging level (default WARNING)")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    demo = commands.add_parser("demo", help="run a demonstration")
+    demos = demo.add_subparsers(dest="demo", required=True)
+    pick_place = demos.add_parser(
+        "pick-place", help="a scripted pick-and-place of one block through "
+                           "the differential-IK source, the impedance "
+                           "controller and the plant")
+    _add_scenario_arguments(pick_place, "PickPlace")
+    pick_place.add_argument("--seed", type=int, default=0,
+                            help="seed of the block's start and goal")
+    pick_place.add_argument("--headless", action="store_true",
+                            help="no live Meshcat; run as fast as possible")
+    pick_place.add_argument("--record", metavar="HTML",
+                            help="save a standalone Meshcat replay here")
+    pick_place.add_argument("--json", action="store_true",
+                            help="print the result as one JSON line")
+    pick_place.set_defaults(handler=_demo_pick_place)
+
+    bench = commands.add_parser("bench", help="run a benchmark")
+    benches = bench.add_subparsers(dest="bench", required=True)
+    station = benches.add_parser(
+        "station", help="real-time factor and tracking errors of the "
+                        "station during the pick-and-place")
+    _add_scenario_arguments(station, "PickPlace")
+    station.add_argument("--seed", type=int, default=0)
+    station.add_argument("--json", action="store_true")
+    station.set_defaults(handler=_bench_station)
+
+    station_command = commands.add_parser(
+        "station", help="build and run the station alone")
+    station_commands = station_command.add_subparsers(dest="station",
+                                                      required=True)
+    run = station_commands.add_parser(
+        "run", help="simulate the station for the scenario's "
+                    "simulation_duration (as Drake's hardware_sim does)")
+    _add_scenario_arguments(run, "Station")
+    run.add_argument("--graphviz", metavar="FILE",
+                     help="write the diagram's Graphviz here")
+    run.add_argument("--json", action="store_true")
+    run.set_defaults(handler=_station_run)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(levelname)s %(name)s: %(message)s")
+    from novaplan_drake.scenario import ScenarioError
+    try:
+        return args.handler(args)
+    except (ScenarioError, FileNotFoundError) as error:
+        print(f"novaplan: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Demonstrations runnable from `novaplan demo`."""

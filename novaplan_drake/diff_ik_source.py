@@ -1,0 +1,448 @@
+"""Tracks an end-effector pose trajectory with Drake's differential IK.
+
+The algorithms (trajectory interpolation, the per-step IK, the checks) are
+plain functions; `DifferentialIkTrajectorySource` is the LeafSystem around
+them. It integrates its own commanded joint positions (as Drake's
+DifferentialInverseKinematicsIntegrator does) and compares them with the
+measured ones, so it stops and says why instead of drifting when a pose is
+out of reach, a limit would be crossed or the arm stops following.
+"""
+
+import copy
+import dataclasses as dc
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.inverse_kinematics import (
+    DifferentialInverseKinematicsParameters,
+    DifferentialInverseKinematicsStatus,
+    DoDifferentialInverseKinematics,
+    InverseKinematics,
+)
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.solvers import Solve
+from pydrake.systems.framework import EventStatus, LeafSystem
+
+from novaplan_drake.controllers import ArmControlModel
+from novaplan_drake.types import MotionStatus, PoseTrajectory
+
+# FR3 Cartesian limits (hardware.md section 2; Franka's docs and libfranka's
+# rate_limiting.h agree).
+FR3_MAX_TRANSLATIONAL_SPEED = 3.0  # m/s
+FR3_MAX_ROTATIONAL_SPEED = 2.5  # rad/s
+
+
+class StepCommand:
+    """The values of a `step_command` port."""
+
+    HOLD = 0
+    EXECUTE = 1
+
+
+@dc.dataclass
+class DifferentialIkConfig:
+    """Settings of the differential-IK trajectory source."""
+
+    # The period of the IK loop, s.
+    period: float = 0.005
+    # The end-effector speed limits used inside the IK (at most the FR3's
+    # Cartesian limits; lower keeps the tracking error small).
+    max_translational_speed: float = 1.0
+    max_rotational_speed: float = 2.0
+    # Fraction of the joint velocity limits the IK may use.
+    joint_velocity_fraction: float = 0.8
+    # N.B. No joint acceleration limit inside the IK: with one, stopping
+    # (v = 0) is no longer always feasible and the QP fails when the path
+    # turns. The trajectories are smooth (minimum jerk) instead.
+    # Pull toward the nominal posture in the Jacobian's null space.
+    joint_centering_gain: float = 1.0
+    # Distance kept from the joint position limits, rad.
+    joint_limit_margin: float = 0.02
+    # The commanded pose may lag the desired one by at most this much
+    # before the motion fails as unreachable (m, rad).
+    max_pose_error: float = 0.01
+    max_rotation_error: float = np.deg2rad(5.0)
+    # For this many consecutive IK steps.
+    max_error_steps: int = 20
+    # The measured joints may lag the commanded ones by at most this (rad):
+    # more means the arm is blocked (collision) or a controller failed.
+    max_joint_following_error: float = 0.25
+    # After the last pose, wait until the commanded pose has converged.
+    settle_time: float = 0.3
+    settle_tolerance: float = 1e-3
+    # Check the trajectory's poses with full IK before moving (number of
+    # evenly spaced samples, 0 to skip).
+    reachability_samples: int = 5
+
+
+@dc.dataclass
+class TrackingState:
+    """The abstract state of the source."""
+
+    status: MotionStatus = MotionStatus.IDLE
+    reason: str = ""
+    trajectory: PoseTrajectory = dc.field(
+        default_factory=PoseTrajectory.empty)
+    last_started_id: int = 0
+    start_time: float = 0.0
+    # Commanded joint positions/velocities at `sample_time`.
+    q: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
+    v: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
+    v_previous: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
+    sample_time: float = 0.0
+    error_steps: int = 0
+    gripper_opening: float = 0.085
+    peak_pose_error: float = 0.0
+
+
+def interpolate_pose(trajectory: PoseTrajectory, time: float):
+    """X_WE at `time` (clamped): linear in translation, slerp in rotation."""
+    times = trajectory.times
+    if time <= times[0]:
+        return trajectory.X_WE[0]
+    if time >= times[-1]:
+        return trajectory.X_WE[-1]
+    index = int(np.searchsorted(times, time, side="right")) - 1
+    fraction = (time - times[index]) / (times[index + 1] - times[index])
+    X_a, X_b = trajectory.X_WE[index], trajectory.X_WE[index + 1]
+    p = (1 - fraction) * X_a.translation() + fraction * X_b.translation()
+    quaternion = X_a.rotation().ToQuaternion().slerp(
+        fraction, X_b.rotation().ToQuaternion())
+    return RigidTransform(RotationMatrix(quaternion), p)
+
+
+def pose_error(X_current: RigidTransform, X_desired: RigidTransform):
+    """(translation error m, rotation error rad) between two poses."""
+    translation = np.linalg.norm(X_desired.translation()
+                                 - X_current.translation())
+    R_error = X_current.rotation().inverse() @ X_desired.rotation()
+    return float(translation), float(R_error.ToAngleAxis().angle())
+
+
+def spatial_velocity_to(X_current: RigidTransform, X_desired: RigidTransform,
+                        dt: float) -> np.ndarray:
+    """V_WE = [w; v] (in W) that moves X_current to X_desired in `dt`."""
+    angle_axis = (X_desired.rotation()
+                  @ X_current.rotation().inverse()).ToAngleAxis()
+    w = angle_axis.axis() * angle_axis.angle() / dt
+    v = (X_desired.translation() - X_current.translation()) / dt
+    return np.concatenate([w, v])
+
+
+def check_trajectory_speeds(trajectory: PoseTrajectory,
+                            max_translational_speed: float,
+                            max_rotational_speed: float) -> str:
+    """An empty string if the trajectory stays within the speed limits,
+    else the reason it does not (with the time and the speed)."""
+    for i in range(len(trajectory.X_WE) - 1):
+        dt = trajectory.times[i + 1] - trajectory.times[i]
+        translation, rotation = pose_error(trajectory.X_WE[i],
+                                           trajectory.X_WE[i + 1])
+        if translation / dt > max_translational_speed + 1e-9:
+            return (f"the trajectory moves at {translation / dt:.2f} m/s at "
+                    f"t={trajectory.times[i]:.3f} s, above the Cartesian "
+                    f"limit of {max_translational_speed:.2f} m/s")
+        if rotation / dt > max_rotational_speed + 1e-9:
+            return (f"the trajectory turns at {rotation / dt:.2f} rad/s at "
+                    f"t={trajectory.times[i]:.3f} s, above the Cartesian "
+                    f"limit of {max_rotational_speed:.2f} rad/s")
+    return ""
+
+
+def solve_pose_ik(model: ArmControlModel, X_WE: RigidTransform,
+                  q_guess: np.ndarray, position_tolerance: float = 1e-3,
+                  rotation_tolerance: float = np.deg2rad(1.0)):
+    """Full inverse kinematics for one TCP pose within the joint limits.
+
+    Returns the joint positions, or None when the pose is out of reach.
+    """
+    ik = InverseKinematics(model.plant)
+    frame = model.tcp_frame()
+    p = X_WE.translation()
+    ik.AddPositionConstraint(frame, np.zeros(3), model.plant.world_frame(),
+                             p - position_tolerance, p + position_tolerance)
+    ik.AddOrientationConstraint(frame, RotationMatrix(),
+                                model.plant.world_frame(), X_WE.rotation(),
+                                rotation_tolerance)
+    program = ik.get_mutable_prog()
+    q = ik.q()
+    program.AddQuadraticErrorCost(np.eye(len(q_guess)), q_guess, q)
+    program.SetInitialGuess(q, q_guess)
+    result = Solve(program)
+    if not result.is_success():
+        return None
+    return result.GetSolution(q)
+
+
+class DifferentialIkTrajectorySource(LeafSystem):
+    """Follows a PoseTrajectory of the TCP on an execute command.
+
+    Input ports:
+      - `trajectory` (abstract PoseTrajectory): the pose path X_WE(t), with
+        times relative to the start of execution and a gripper schedule.
+      - `step_command` (1-vector): StepCommand.EXECUTE starts a trajectory
+        whose id differs from the last one started; HOLD does nothing.
+      - `robot_state` (2n-vector): measured arm positions and velocities.
+    Output ports:
+      - `q_desired`, `v_desired`, `a_desired` (n-vectors).
+      - `gripper_opening` (1-vector, metres between the pads).
+      - `motion_status` (1-vector, a MotionStatus value).
+      - `tracking` (abstract TrackingState) for logs and tests: the status,
+        its reason, the peak pose error.
+    """
+
+    def __init__(self, model: ArmControlModel,
+                 config: DifferentialIkConfig = DifferentialIkConfig(),
+                 initial_gripper_opening: float = 0.085):
+        super().__init__()
+        self._model = model
+        self._config = config
+        self._plant = model.plant
+        self._plant_context = self._plant.CreateDefaultContext()
+        self._frame = model.tcp_frame()
+        num_joints = model.num_joints
+        self._num_joints = num_joints
+        lower, upper = model.position_limits()
+        v_lower, v_upper = model.velocity_limits()
+        parameters = DifferentialInverseKinematicsParameters(
+            num_positions=num_joints, num_velocities=num_joints)
+        parameters.set_time_step(config.period)
+        margin = config.joint_limit_margin
+        parameters.set_joint_position_limits((lower + margin,
+                                              upper - margin))
+        fraction = config.joint_velocity_fraction
+        parameters.set_joint_velocity_limits((fraction * v_lower,
+                                              fraction * v_upper))
+        speed = min(config.max_translational_speed,
+                    FR3_MAX_TRANSLATIONAL_SPEED)
+        parameters.set_end_effector_translational_velocity_limits(
+            [-speed] * 3, [speed] * 3)
+        parameters.set_end_effector_angular_speed_limit(
+            min(config.max_rotational_speed, FR3_MAX_ROTATIONAL_SPEED))
+        parameters.set_joint_centering_gain(
+            config.joint_centering_gain * np.eye(num_joints))
+        self._parameters = parameters
+        self._lower, self._upper = lower, upper
+
+        self._trajectory = self.DeclareAbstractInputPort(
+            "trajectory", AbstractValue.Make(PoseTrajectory.empty()))
+        self._command = self.DeclareVectorInputPort("step_command", 1)
+        self._robot_state = self.DeclareVectorInputPort("robot_state",
+                                                        2 * num_joints)
+        initial = TrackingState(gripper_opening=initial_gripper_opening)
+        self._state_index = self.DeclareAbstractState(
+            AbstractValue.Make(initial))
+        state_ticket = {self.abstract_state_ticket(self._state_index)}
+        self.DeclareVectorOutputPort(
+            "q_desired", num_joints, self._calc_q_desired,
+            prerequisites_of_calc={self.time_ticket(),
+                                   self._robot_state.ticket()} | state_ticket)
+        self.DeclareVectorOutputPort("v_desired", num_joints,
+                                     self._calc_v_desired,
+                                     prerequisites_of_calc=state_ticket)
+        self.DeclareVectorOutputPort("a_desired", num_joints,
+                                     self._calc_a_desired,
+                                     prerequisites_of_calc=state_ticket)
+        self.DeclareVectorOutputPort("gripper_opening", 1,
+                                     self._calc_gripper_opening,
+                                     prerequisites_of_calc=state_ticket)
+        self.DeclareVectorOutputPort("motion_status", 1, self._calc_status,
+                                     prerequisites_of_calc=state_ticket)
+        self.DeclareStateOutputPort("tracking", self._state_index)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0,
+                                                    self._update)
+        # The same handler on a forced trigger, for tests.
+        self.DeclareForcedUnrestrictedUpdateEvent(self._update)
+
+    # ----- events -----
+
+    def _initialize(self, context, state):
+        new = copy.copy(self._tracking(context))
+        q_measured = self._robot_state.Eval(context)[:self._num_joints]
+        new.q = np.array(q_measured)
+        new.v = np.zeros(self._num_joints)
+        new.v_previous = np.zeros(self._num_joints)
+        new.sample_time = context.get_time()
+        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _update(self, context, state):
+        old = self._tracking(context)
+        new = copy.copy(old)
+        now = context.get_time()
+        if new.q.size == 0:
+            new.q = np.array(self._robot_state.Eval(context)[
+                :self._num_joints])
+            new.v = np.zeros(self._num_joints)
+            new.v_previous = np.zeros(self._num_joints)
+        # Advance the commanded position to now before deciding anything.
+        new.q = new.q + new.v * (now - new.sample_time)
+        new.sample_time = now
+        new.v_previous = new.v
+        new.v = np.zeros(self._num_joints)
+
+        trajectory = self._trajectory.Eval(context)
+        command = int(round(self._command.Eval(context)[0]))
+        if (command == StepCommand.EXECUTE and trajectory.id != 0
+                and trajectory.id != new.last_started_id
+                and new.status != MotionStatus.RUNNING):
+            self._start(new, trajectory, now)
+        if new.status == MotionStatus.RUNNING:
+            self._track(new, context, now)
+        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _start(self, new: TrackingState, trajectory: PoseTrajectory,
+               now: float):
+        new.last_started_id = trajectory.id
+        new.trajectory = trajectory
+        new.start_time = now
+        new.error_steps = 0
+        new.peak_pose_error = 0.0
+        new.status = MotionStatus.RUNNING
+        new.reason = ""
+        if trajectory.times.size == 0:
+            self._fail(new, f"trajectory {trajectory.id} has no poses")
+            return
+        reason = check_trajectory_speeds(
+            trajectory, FR3_MAX_TRANSLATIONAL_SPEED, FR3_MAX_ROTATIONAL_SPEED)
+        if reason:
+            self._fail(new, f"trajectory {trajectory.id} refused: {reason}")
+            return
+        samples = self._config.reachability_samples
+        if samples > 0:
+            indices = np.unique(np.linspace(
+                0, trajectory.times.size - 1, samples).round().astype(int))
+            q_guess = new.q
+            for index in indices:
+                X_WE = trajectory.X_WE[index]
+                q_solution = solve_pose_ik(self._model, X_WE, q_guess)
+                if q_solution is None:
+                    p = np.round(X_WE.translation(), 3).tolist()
+                    self._fail(new, (
+                        f"trajectory {trajectory.id} refused: unreachable "
+                        f"pose at t={trajectory.times[index]:.3f} s "
+                        f"(TCP position {p} m in the world)"))
+                    return
+                q_guess = q_solution
+
+    def _fail(self, new: TrackingState, reason: str):
+        new.status = MotionStatus.FAILED
+        new.reason = reason
+        new.v = np.zeros(self._num_joints)
+
+    def _track(self, new: TrackingState, context, now: float):
+        config = self._config
+        trajectory = new.trajectory
+        elapsed = now - new.start_time
+        new.gripper_opening = (trajectory.gripper.opening_at(elapsed)
+                               if trajectory.gripper is not None
+                               else new.gripper_opening)
+        q_measured = self._robot_state.Eval(context)[:self._num_joints]
+        following = np.abs(q_measured - new.q)
+        if np.max(following) > config.max_joint_following_error:
+            joint = self._model.joint_names()[int(np.argmax(following))]
+            self._fail(new, (
+                f"the arm does not follow the command: {joint} is "
+                f"{np.max(following):.3f} rad away (blocked or collision?)"))
+            return
+
+        plant, plant_context = self._plant, self._plant_context
+        plant.SetPositions(plant_context, new.q)
+        X_WE_now = plant.CalcRelativeTransform(
+            plant_context, plant.world_frame(), self._frame)
+        X_WE_next = interpolate_pose(trajectory, elapsed + config.period)
+        translation_error, rotation_error = pose_error(X_WE_now, X_WE_next)
+        new.peak_pose_error = max(new.peak_pose_error, translation_error)
+
+        if elapsed > trajectory.duration:
+            if (translation_error < config.settle_tolerance
+                    and rotation_error < 10 * config.settle_tolerance):
+                new.status = MotionStatus.DONE
+                new.reason = (f"trajectory {trajectory.id} done in "
+                              f"{elapsed:.2f} s")
+                return
+            if elapsed > trajectory.duration + config.settle_time:
+                self._fail(new, (
+                    f"trajectory {trajectory.id}: the final pose was not "
+                    f"reached ({translation_error * 1000:.1f} mm, "
+                    f"{np.rad2deg(rotation_error):.1f} deg away after the "
+                    f"settle time)"))
+                return
+
+        J_WE = plant.CalcJacobianSpatialVelocity(
+            plant_context, JacobianWrtVariable.kV, self._frame, np.zeros(3),
+            plant.world_frame(), plant.world_frame())
+        V_WE_desired = spatial_velocity_to(X_WE_now, X_WE_next, config.period)
+        self._parameters.set_nominal_joint_position(new.q)
+        result = DoDifferentialInverseKinematics(
+            new.q, new.v_previous, V_WE_desired, J_WE, self._parameters)
+        if result.status != DifferentialInverseKinematicsStatus.kSolutionFound:
+            self._fail(new, (
+                f"differential IK found no solution at t={elapsed:.3f} s of "
+                f"trajectory {trajectory.id} ({result.status})"))
+            return
+        new.v = np.array(result.joint_velocities).reshape(-1)
+        q_next = new.q + new.v * config.period
+        plant.SetPositions(plant_context, q_next)
+        X_WE_reached = plant.CalcRelativeTransform(
+            plant_context, plant.world_frame(), self._frame)
+        translation_error, rotation_error = pose_error(X_WE_reached,
+                                                       X_WE_next)
+        if (translation_error > config.max_pose_error
+                or rotation_error > config.max_rotation_error):
+            new.error_steps += 1
+        else:
+            new.error_steps = 0
+        if new.error_steps > config.max_error_steps:
+            near_limit = (np.minimum(q_next - self._lower,
+                                     self._upper - q_next)
+                          < 2 * config.joint_limit_margin)
+            detail = ""
+            if np.any(near_limit):
+                names = [self._model.joint_names()[i]
+                         for i in np.flatnonzero(near_limit)]
+                detail = f"; at the position limit of {', '.join(names)}"
+            self._fail(new, (
+                f"unreachable pose at t={elapsed:.3f} s of trajectory "
+                f"{trajectory.id}: the TCP lags the path by "
+                f"{translation_error * 1000:.1f} mm and "
+                f"{np.rad2deg(rotation_error):.1f} deg{detail}"))
+
+    # ----- outputs -----
+
+    def _tracking(self, context) -> TrackingState:
+        return context.get_abstract_state(self._state_index).get_value()
+
+    def _calc_q_desired(self, context, output):
+        tracking = self._tracking(context)
+        if tracking.q.size == 0:
+            output.SetFromVector(self._robot_state.Eval(context)[
+                :self._num_joints])
+            return
+        # Between IK steps the command moves on at the step's velocity, so
+        # the controller sees a smooth reference rather than a staircase.
+        dt = min(max(context.get_time() - tracking.sample_time, 0.0),
+                 self._config.period)
+        output.SetFromVector(tracking.q + tracking.v * dt)
+
+    def _calc_v_desired(self, context, output):
+        tracking = self._tracking(context)
+        output.SetFromVector(tracking.v if tracking.v.size
+                             else np.zeros(self._num_joints))
+
+    def _calc_a_desired(self, context, output):
+        tracking = self._tracking(context)
+        if tracking.v.size == 0 or tracking.v_previous.size == 0:
+            output.SetFromVector(np.zeros(self._num_joints))
+            return
+        output.SetFromVector((tracking.v - tracking.v_previous)
+                             / self._config.period)
+
+    def _calc_gripper_opening(self, context, output):
+        output.SetAtIndex(0, self._tracking(context).gripper_opening)
+
+    def _calc_status(self, context, output):
+        output.SetAtIndex(0, float(int(self._tracking(context).status)))

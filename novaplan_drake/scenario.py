@@ -1,0 +1,216 @@
+"""The scenario schema: which models, drivers, cameras and settings to use.
+
+In the style of Drake's examples/hardware_sim: one dataclass whose fields are
+Drake's own config structs plus this project's driver types, loaded with
+`yaml_load_typed` in two passes (a named scenario from a file, then a YAML
+string of overrides, usually from the command line). Unknown keys are errors.
+"""
+
+# N.B. Mutable dataclass defaults are fine here: yaml_load_typed deep-copies.
+# ruff: noqa: RUF009
+
+import dataclasses as dc
+import math
+import typing
+
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.lcm import DrakeLcmParams
+from pydrake.multibody.parsing import ModelDirective
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.analysis import SimulatorConfig
+from pydrake.systems.sensors import CameraConfig
+from pydrake.visualization import VisualizationConfig
+
+from novaplan_drake.resources import find_scenario_file
+
+# The FR3 "ready" configuration that libfranka's examples move to
+# (shared/facts/hardware.md section 6).
+FR3_Q_READY = [0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2,
+               math.pi / 4]
+
+
+@dc.dataclass
+class JointImpedanceDriver:
+    """Torque control of an arm: tau = K (q_d - q) + D (v_d - v) + g (+ c).
+
+    The defaults are libfranka's joint-impedance example gains
+    (examples/joint_impedance_control.cpp, hardware.md section 6).
+    """
+
+    # Joint stiffness K, N m / rad.
+    stiffness: list[float] = dc.field(
+        default_factory=lambda: [600.0, 600.0, 600.0, 600.0, 250.0, 150.0,
+                                 50.0])
+    # Joint damping D, N m s / rad.
+    damping: list[float] = dc.field(
+        default_factory=lambda: [50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
+    # Add the Coriolis and centrifugal terms (as libfranka's example does).
+    compensate_coriolis: bool = True
+    # Add M(q) * vdot_desired, the inertial feed-forward (off in libfranka's
+    # example; on here it halves the tracking error of fast moves).
+    feedforward_acceleration: bool = True
+    # The model instance whose bodies the controller treats as a rigid
+    # payload on the flange (like libfranka's end-effector load setting).
+    end_effector_model: str = "robotiq_2f85"
+    # The frame the trajectory sources track (the tool centre point).
+    tcp_frame: str = "robotiq_2f85::robotiq_tcp"
+    # The rate at which the controller computes torques (FCI runs 1 kHz).
+    control_period: float = 0.001
+
+
+@dc.dataclass
+class GripperDriver:
+    """Position control of a parallel gripper with a force limit.
+
+    The command is the opening between the pads in metres; the driver
+    rate-limits it to the closing speed and a PD loop inside the plant
+    (SAP's implicit PD, stable at any time step) pushes with at most
+    `max_force`, as the Robotiq firmware does.
+    """
+
+    # Grip force limit, N (the 2F-85 datasheet allows 20-235 N).
+    max_force: float = 60.0
+    # Finger speed limit, m/s of the opening (datasheet: 0.02-0.15).
+    max_speed: float = 0.15
+    # PD gains on the finger joint (N/m, N s/m).
+    kp: float = 2000.0
+    kd: float = 40.0
+    # The stroke: the widest opening between the pads, m.
+    max_opening: float = 0.085
+    # The actuated joint; the other finger follows by a coupler constraint.
+    actuated_joint: str = "left_finger_joint"
+    coupled_joint: str = "right_finger_joint"
+
+
+@dc.dataclass
+class DepthNoiseConfig:
+    """A RealSense D455-like depth model applied to a rendered depth image.
+
+    Stereo depth error grows with the square of the distance; the datasheet
+    quotes RMS error under 2% at 4 m (hardware.md section 5), so the standard
+    deviation is sigma(z) = rms_fraction * z^2 / reference_depth.
+    Returns outside [min_depth, max_depth] are holes (NaN), as are a few
+    random pixels (the datasheet's fill rate is at least 99%).
+    """
+
+    rms_fraction_at_reference: float = 0.02
+    reference_depth: float = 4.0
+    # The D455 Min-Z at 1280x720 is about 0.52 m; the ideal range ends at 6 m.
+    min_depth: float = 0.52
+    max_depth: float = 6.0
+    # The fraction of valid pixels dropped at random (1 - fill rate).
+    dropout_fraction: float = 0.005
+    # Seed of the noise; each frame draws from (seed, frame time).
+    seed: int = 0
+    # False gives the ideal rendered depth (with holes only out of range).
+    enabled: bool = True
+
+
+@dc.dataclass
+class CameraDriver:
+    """A camera: Drake's CameraConfig plus the sensor's depth model."""
+
+    camera: CameraConfig = dc.field(default_factory=CameraConfig)
+    depth_noise: DepthNoiseConfig = dc.field(
+        default_factory=DepthNoiseConfig)
+
+
+def _default_plant_config():
+    # SAP is required for the gripper's coupler constraint and implicit PD.
+    return MultibodyPlantConfig(time_step=0.001,
+                                discrete_contact_approximation="sap",
+                                contact_model="point")
+
+
+def _default_lcm_buses():
+    # No LCM traffic in simulation unless a scenario asks for it.
+    return {"default": DrakeLcmParams(lcm_url="memq://null")}
+
+
+@dc.dataclass
+class Scenario:
+    """Defines the YAML format for a (possibly stochastic) scenario."""
+
+    # The random seed for all stochasticity in the scenario: the initial
+    # scene randomisation, sensor noise and model backends.
+    random_seed: int = 0
+
+    # The maximum simulation time (in seconds) for programs that just run
+    # the station (e.g. the smoke tests).
+    simulation_duration: float = math.inf
+
+    # Simulator configuration (integrator and publisher parameters).
+    simulator_config: SimulatorConfig = dc.field(
+        default_factory=lambda: SimulatorConfig(
+            max_step_size=0.01, use_error_control=False,
+            accuracy=1.0e-2, publish_every_time_step=False))
+
+    # Plant configuration (time step and contact parameters).
+    plant_config: MultibodyPlantConfig = dc.field(
+        default_factory=_default_plant_config)
+
+    # All of the fully deterministic elements of the simulation.
+    directives: list[ModelDirective] = dc.field(default_factory=list)
+
+    # The name of the arm's model instance in the directives.
+    arm_model: str = "fr3"
+
+    # Driver configurations, keyed by model instance name.
+    model_drivers: dict[str, typing.Union[
+        JointImpedanceDriver, GripperDriver]] = dc.field(
+            default_factory=dict)
+
+    # Cameras, keyed by camera name (the exported ports are
+    # <name>.rgb_image, <name>.depth_image, ...).
+    cameras: dict[str, CameraDriver] = dc.field(default_factory=dict)
+
+    # A map of {bus_name: lcm_params} for LCM transceivers.
+    lcm_buses: dict[str, DrakeLcmParams] = dc.field(
+        default_factory=_default_lcm_buses)
+
+    # Meshcat (and LCM) visualization.
+    visualization: VisualizationConfig = dc.field(
+        default_factory=lambda: VisualizationConfig(
+            publish_period=1 / 32, publish_contacts=False,
+            enable_alpha_sliders=False))
+
+    # The arm's initial joint positions (radians); empty keeps the model's
+    # defaults from the directives.
+    initial_arm_positions: list[float] = dc.field(
+        default_factory=lambda: list(FR3_Q_READY))
+
+    # The initial gripper opening in metres.
+    initial_gripper_opening: float = 0.085
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override that cannot be loaded or built."""
+
+
+def load_scenario(*, filename: str = "scenarios.yaml",
+                  scenario_name: str | None = None,
+                  scenario_text: str = "{}") -> Scenario:
+    """Loads a named scenario from a file, then applies a YAML override.
+
+    `filename` is a path or a file name in the project's `diagrams/` folder.
+    With `scenario_name=None` the whole file is the scenario.
+    Raises ScenarioError naming the file, scenario and the unknown or bad
+    field.
+    """
+    path = find_scenario_file(filename)
+    try:
+        result = yaml_load_typed(schema=Scenario, filename=str(path),
+                                 child_name=scenario_name,
+                                 defaults=Scenario())
+    except RuntimeError as error:
+        raise ScenarioError(
+            f"Cannot load scenario '{scenario_name}' from {path}: {error}"
+        ) from error
+    try:
+        result = yaml_load_typed(schema=Scenario, data=scenario_text,
+                                 defaults=result)
+    except RuntimeError as error:
+        raise ScenarioError(
+            f"Cannot apply the scenario override {scenario_text!r}: {error}"
+        ) from error
+    return result
