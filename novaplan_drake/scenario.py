@@ -168,11 +168,13 @@ class Scenario:
     lcm_buses: dict[str, DrakeLcmParams] = dc.field(
         default_factory=_default_lcm_buses)
 
-    # Meshcat (and LCM) visualization.
+    # Meshcat (and LCM) visualization. Meshcat is used only when the
+    # caller passes one to MakeStation (no server is started behind the
+    # user's back: tests and benchmarks build many stations).
     visualization: VisualizationConfig = dc.field(
         default_factory=lambda: VisualizationConfig(
             publish_period=1 / 32, publish_contacts=False,
-            enable_alpha_sliders=False))
+            enable_alpha_sliders=False, enable_meshcat_creation=False))
 
     # The arm's initial joint positions (radians); empty keeps the model's
     # defaults from the directives.

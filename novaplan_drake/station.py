@@ -29,13 +29,10 @@ from pydrake.multibody.parsing import (
     Parser,
     ProcessModelDirectives,
 )
-from pydrake.multibody.plant import (
-    AddMultibodyPlant,
-    MultibodyPlant,
-    PdControllerGains,
-)
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
 from pydrake.multibody.tree import (
     ModelInstanceIndex,
+    PdControllerGains,
     ScopedName,
     SpatialInertia,
 )

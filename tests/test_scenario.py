@@ -172,9 +172,11 @@ class TestWholeProgram(unittest.TestCase):
         self._run("Defaults")
 
     def test_one_of_everything_program(self):
-        """`novaplan station run` runs OneOfEverything, graphviz split."""
+        """`novaplan station run` runs OneOfEverything and dumps Graphviz."""
         dot = self._run("OneOfEverything")
-        self.assertIn("(split)", dot)
+        for name in ("fr3.impedance_controller", "scene_camera.depth_model",
+                     "gripper.driver"):
+            self.assertIn(name, dot)
 
 
 if __name__ == "__main__":

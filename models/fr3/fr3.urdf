@@ -320,16 +320,24 @@ Franka Hand convention is rpy 0 0 -pi/4, hardware.md section 1).
 
   <!-- ===================================================================
        Self-collision filters. Drake already ignores pairs joined by a joint
-       (parent-child) and bodies welded together (link7-link8). The capsules
-       of links one or two joints apart overlap at ordinary poses (e.g.
-       link5-link7 in SAP, drake-notes gotcha 8; link0-link2 around the
-       shoulder; link2-link4 around the elbow), so each group below is a
-       window along the chain whose members ignore each other:
+       (parent-child) and bodies welded together (link7-link8). Each group
+       below is a window along the chain whose members ignore each other,
+       so no two links at most two joints apart (and nothing in the wrist)
+       ever report contact:
          fr3_base     = link0 link1 link2
+         fr3_shoulder = link1 link2 link3
          fr3_upperarm = link2 link3 link4
          fr3_wrist    = link4 link5 link6 link7 link8
-       Links further apart (e.g. link1 vs link5/6/7, link0 vs link7, link3
-       vs link6/7) still collide, so the arm cannot fold into its base.
+       Why: sampling 300 random configurations within the limits, the only
+       capsule pair at most two joints apart that ever overlapped was
+       link1-link3 (24% of samples: the L1 and L3 capsules meet at the
+       shoulder when joint 2 is bent far; the joint-2 limit, not the
+       geometry, keeps the real links apart). The other windowed pairs
+       never overlapped (closest: link5-link7 +3 mm; drake-notes gotcha 8
+       saw link5-link7 contact with cruder spheres), so filtering them only
+       guards against approximation error. Links further apart (e.g.
+       link1/link0 vs link5/6/7, link2 vs link5/6, link3 vs link5/6/7)
+       still collide, so the arm cannot fold into itself or its base.
        =================================================================== -->
 
   <drake:collision_filter_group name="fr3_base">
@@ -337,6 +345,12 @@ Franka Hand convention is rpy 0 0 -pi/4, hardware.md section 1).
     <drake:member link="fr3_link1"/>
     <drake:member link="fr3_link2"/>
     <drake:ignored_collision_filter_group name="fr3_base"/>
+  </drake:collision_filter_group>
+  <drake:collision_filter_group name="fr3_shoulder">
+    <drake:member link="fr3_link1"/>
+    <drake:member link="fr3_link2"/>
+    <drake:member link="fr3_link3"/>
+    <drake:ignored_collision_filter_group name="fr3_shoulder"/>
   </drake:collision_filter_group>
   <drake:collision_filter_group name="fr3_upperarm">
     <drake:member link="fr3_link2"/>

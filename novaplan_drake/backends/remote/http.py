@@ -64,6 +64,11 @@ class HttpConfig:
     use_environment_proxies: bool = False
 
     def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field. yaml_load_typed sets
+        fields after construction, so the clients call this again."""
         if self.max_attempts < 1:
             raise ValueError(f"HttpConfig.max_attempts must be >= 1, got "
                              f"{self.max_attempts}")

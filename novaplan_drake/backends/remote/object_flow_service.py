@@ -126,6 +126,11 @@ class ObjectFlowServiceConfig:
     cache_size: int = 4
 
     def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field. yaml_load_typed sets
+        fields after construction, so the clients call this again."""
         if self.affine_method not in ("ransac", "irls"):
             raise ValueError(f"ObjectFlowServiceConfig.affine_method must be "
                              f"'ransac' or 'irls', got "
@@ -246,6 +251,8 @@ class RemoteObjectFlowClient:
     def __init__(self, config: ObjectFlowServiceConfig | None = None, *,
                  sleep=time.sleep):
         self.config = config or ObjectFlowServiceConfig()
+        self.config.validate()
+        self.config.http.validate()
         self._sleep = sleep
         self._http = ServiceHttpClient(SERVICE_NAME, self.config.base_url,
                                        self.config.http, sleep=sleep)

@@ -112,6 +112,11 @@ class VideoServiceConfig:
     backend_name: str = "wan2.2-remote"
 
     def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field. yaml_load_typed sets
+        fields after construction, so the clients call this again."""
         if self.first_last_frame_mode not in (MODE_FULL, MODE_GENERATE_ONLY):
             raise ValueError(
                 f"VideoServiceConfig.first_last_frame_mode must be "
@@ -156,6 +161,8 @@ class VideoServiceClient:
     def __init__(self, config: VideoServiceConfig | None = None, *,
                  sleep=time.sleep):
         self.config = config or VideoServiceConfig()
+        self.config.validate()
+        self.config.http.validate()
         self._sleep = sleep
         self._http = ServiceHttpClient(SERVICE_NAME, self.config.base_url,
                                        self.config.http, sleep=sleep)
@@ -422,6 +429,8 @@ class RemoteVideoGenerator:
     def __init__(self, config: VideoServiceConfig | None = None, *,
                  sleep=time.sleep):
         self.config = config or VideoServiceConfig()
+        self.config.validate()
+        self.config.http.validate()
         self.client = VideoServiceClient(self.config, sleep=sleep)
 
     def close(self) -> None:

@@ -170,6 +170,17 @@ class OpenAiVlmConfig:
                 raise ValueError(f"OpenAiVlmConfig.{message}")
 
 
+def downscaled_size(width: int, height: int, max_side: int = 0
+                    ) -> tuple[int, int]:
+    """The (width, height) of an image whose longer side is cut to
+    `max_side` (0: unchanged), aspect kept; never larger."""
+    if not max_side or max(width, height) <= max_side:
+        return width, height
+    scale = max_side / max(width, height)
+    return (max(1, int(round(width * scale))),
+            max(1, int(round(height * scale))))
+
+
 def encode_png_data_url(rgb: np.ndarray, max_side: int = 0
                         ) -> tuple[str, tuple[int, int]]:
     """An RGB image as a data:image/png;base64 URL, and its sent size.
@@ -179,10 +190,8 @@ def encode_png_data_url(rgb: np.ndarray, max_side: int = 0
     """
     rgb = as_rgb(rgb)
     height, width = rgb.shape[:2]
-    if max_side and max(height, width) > max_side:
-        scale = max_side / max(height, width)
-        width = max(1, int(round(width * scale)))
-        height = max(1, int(round(height * scale)))
+    width, height = downscaled_size(width, height, max_side)
+    if (width, height) != (rgb.shape[1], rgb.shape[0]):
         rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
     ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
     if not ok:
@@ -359,8 +368,9 @@ class OpenAiCompatibleVlm:
         current_rgb = as_rgb(current, "current")
         # The model points in the image it sees, which may be downscaled;
         # the contact pixel is mapped back to `current`'s resolution.
-        _, (sent_width, sent_height) = encode_png_data_url(
-            current_rgb, self._config.image_max_side)
+        height, width = current_rgb.shape[:2]
+        sent_width, sent_height = downscaled_size(
+            width, height, self._config.image_max_side)
         choice = self._call(
             RECOVERY_POLICY,
             fields=dict(goal=goal, action=action.text,
@@ -378,7 +388,6 @@ class OpenAiCompatibleVlm:
                             previous_recovery_actions)))
         if choice.contact_pixel is None:
             return choice
-        height, width = current_rgb.shape[:2]
         u, v = choice.contact_pixel
         # Pixel centres map to pixel centres.
         u = min(width - 1, int(math.floor((u + 0.5) * width / sent_width)))
@@ -406,7 +415,7 @@ class OpenAiCompatibleVlm:
                                            params, stats)
         except VlmCallError as error:
             self._log_call(contract_name, started, stats, "failed",
-                           error.reason)
+                           str(error))
             raise
         self._log_call(contract_name, started, stats, "ok")
         return value
