@@ -35,13 +35,13 @@ OneOfEverything:
       feedforward_acceleration: false
       end_effector_model: robotiq_2f85
       tcp_frame: robotiq_2f85::robotiq_tcp
-      control_period: 0.001
     robotiq_2f85: !GripperDriver
       max_force: 40.0
       max_speed: 0.1
       kp: 2000.0
       kd: 40.0
       max_opening: 0.085
+      update_period: 0.005
       actuated_joint: left_finger_joint
       coupled_joint: right_finger_joint
   cameras:

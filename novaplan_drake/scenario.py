@@ -54,8 +54,8 @@ class JointImpedanceDriver:
     end_effector_model: str = "robotiq_2f85"
     # The frame the trajectory sources track (the tool centre point).
     tcp_frame: str = "robotiq_2f85::robotiq_tcp"
-    # The rate at which the controller computes torques (FCI runs 1 kHz).
-    control_period: float = 0.001
+    # N.B. The controller computes a torque at every plant step (1 kHz by
+    # default, FCI's rate).
 
 
 @dc.dataclass
@@ -77,6 +77,9 @@ class GripperDriver:
     kd: float = 40.0
     # The stroke: the widest opening between the pads, m.
     max_opening: float = 0.085
+    # The period of the set-point update, s (the plant's PD runs every
+    # plant step in between).
+    update_period: float = 0.005
     # The actuated joint; the other finger follows by a coupler constraint.
     actuated_joint: str = "left_finger_joint"
     coupled_joint: str = "right_finger_joint"
@@ -209,8 +212,10 @@ def load_scenario(*, filename: str = "scenarios.yaml",
             f"Cannot load scenario '{scenario_name}' from {path}: {error}"
         ) from error
     try:
+        # A map given in the override replaces the file's map (so that
+        # `{cameras: {}}` removes the cameras), rather than merging into it.
         result = yaml_load_typed(schema=Scenario, data=scenario_text,
-                                 defaults=result)
+                                 defaults=result, retain_map_defaults=False)
     except RuntimeError as error:
         raise ScenarioError(
             f"Cannot apply the scenario override {scenario_text!r}: {error}"

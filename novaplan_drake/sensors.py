@@ -47,12 +47,13 @@ def apply_depth_model(depth: np.ndarray, config: DepthNoiseConfig,
     if not config.enabled:
         result[valid] = depth[valid]
         return result
-    values = depth[valid].astype(np.float64)
-    values += generator.standard_normal(values.size) * depth_noise_sigma(
-        values, config)
-    result[valid] = values.astype(np.float32)
+    values = depth[valid]
+    # float32 draws: half the cost of float64, far finer than the noise.
+    noise = generator.standard_normal(values.size, dtype=np.float32)
+    result[valid] = values + noise * depth_noise_sigma(values, config)
     if config.dropout_fraction > 0:
-        dropped = generator.random(depth.shape) < config.dropout_fraction
+        dropped = (generator.random(depth.shape, dtype=np.float32)
+                   < config.dropout_fraction)
         result[dropped] = np.nan
     return result
 

@@ -16,6 +16,7 @@ station) may read.
 """
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     CollisionFilterDeclaration,
     GeometrySet,
@@ -38,8 +39,13 @@ from pydrake.multibody.tree import (
 )
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.lcm import ApplyLcmBusConfig
-from pydrake.systems.primitives import Demultiplexer
-from pydrake.systems.sensors import RgbdSensor, RgbdSensorDiscrete
+from pydrake.systems.primitives import Demultiplexer, ZeroOrderHold
+from pydrake.systems.sensors import (
+    ImageDepth32F,
+    ImageLabel16I,
+    ImageRgba8U,
+    RgbdSensor,
+)
 from pydrake.visualization import ApplyVisualizationConfig
 
 from novaplan_drake.controllers import ArmControlModel, make_arm_control_model
@@ -166,28 +172,50 @@ def _add_camera(builder, plant, scene_graph, name, camera_driver):
         parent_id=plant.GetBodyFrameIdOrThrow(frame.body().index()),
         X_PB=X_BodySensor, color_camera=color_camera,
         depth_camera=depth_camera)
-    # The discrete wrapper renders once per frame period (a zero-order
-    # hold), as a real camera delivers frames at its rate.
-    discrete = builder.AddNamedSystem(
-        f"{name}.rgbd_sensor",
-        RgbdSensorDiscrete(sensor=sensor, period=1.0 / camera.fps,
-                           render_label_image=camera.label))
+    sensor = builder.AddNamedSystem(f"{name}.rgbd_sensor", sensor)
     builder.Connect(scene_graph.get_query_output_port(),
-                    discrete.query_object_input_port())
+                    sensor.query_object_input_port())
+    # Zero-order holds make the camera render once per frame period, as a
+    # real camera delivers frames at its rate. (Drake's RgbdSensorDiscrete
+    # would also hold the 16-bit depth image, which costs a second depth
+    # render per frame that nothing here reads.)
+    period = 1.0 / camera.fps
+    color_hold = builder.AddNamedSystem(
+        f"{name}.color_hold", ZeroOrderHold(
+            period, AbstractValue.Make(ImageRgba8U(camera.width,
+                                                   camera.height)),
+            offset_sec=camera.capture_offset))
+    builder.Connect(sensor.color_image_output_port(),
+                    color_hold.get_input_port())
+    depth_hold = builder.AddNamedSystem(
+        f"{name}.depth_hold", ZeroOrderHold(
+            period, AbstractValue.Make(ImageDepth32F(camera.width,
+                                                     camera.height)),
+            offset_sec=camera.capture_offset))
+    # The depth model sits before its hold, so noise is drawn once per
+    # frame, at the capture time.
     depth_model = builder.AddNamedSystem(
         f"{name}.depth_model",
         DepthSensorModel(camera_driver.depth_noise, camera.width,
                          camera.height))
-    builder.Connect(discrete.depth_image_32F_output_port(),
+    builder.Connect(sensor.depth_image_32F_output_port(),
                     depth_model.get_input_port())
-    builder.ExportOutput(discrete.color_image_output_port(),
-                         f"{name}.rgb_image")
-    builder.ExportOutput(depth_model.get_output_port(),
+    builder.Connect(depth_model.get_output_port(),
+                    depth_hold.get_input_port())
+    builder.ExportOutput(color_hold.get_output_port(), f"{name}.rgb_image")
+    builder.ExportOutput(depth_hold.get_output_port(),
                          f"{name}.depth_image")
-    builder.ExportOutput(discrete.body_pose_in_world_output_port(),
+    builder.ExportOutput(sensor.body_pose_in_world_output_port(),
                          f"{name}.body_pose_in_world")
     if camera.label:
-        builder.ExportOutput(discrete.label_image_output_port(),
+        label_hold = builder.AddNamedSystem(
+            f"{name}.label_hold", ZeroOrderHold(
+                period, AbstractValue.Make(ImageLabel16I(camera.width,
+                                                         camera.height)),
+                offset_sec=camera.capture_offset))
+        builder.Connect(sensor.label_image_output_port(),
+                        label_hold.get_input_port())
+        builder.ExportOutput(label_hold.get_output_port(),
                              f"{name}.label_image")
 
 
@@ -263,8 +291,7 @@ def MakeStation(scenario: Scenario, meshcat=None) -> Diagram:
             f"{GRIPPER_PORT_PREFIX}.driver",
             GripperPositionDriver(gripper_driver,
                                   scenario.initial_gripper_opening,
-                                  period=scenario.plant_config.time_step
-                                  or 0.001))
+                                  period=gripper_driver.update_period))
         builder.Connect(plant.get_state_output_port(gripper),
                         driver.GetInputPort("finger_state"))
         builder.Connect(driver.GetOutputPort("finger_desired_state"),

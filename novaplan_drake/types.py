@@ -17,13 +17,29 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 
+class _Immutable:
+    """Copies of an immutable value are the value itself.
+
+    Drake clones abstract state and port values (Value[object] deep-copies)
+    at every event; a trajectory of hundreds of poses or a video of 41
+    frames would be copied thousands of times per episode. These contracts
+    are immutable by convention, so sharing is safe.
+    """
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+
 def _require(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
 
 
 @dc.dataclass(frozen=True)
-class CameraIntrinsics:
+class CameraIntrinsics(_Immutable):
     """A pinhole model: focal lengths and principal point in pixels."""
 
     width: int
@@ -55,7 +71,7 @@ class CameraIntrinsics:
 
 
 @dc.dataclass(frozen=True)
-class Observation:
+class Observation(_Immutable):
     """One RGB-D frame of the real (or simulated) sensor, with its pose."""
 
     rgb: np.ndarray  # H x W x 3 uint8
@@ -85,7 +101,7 @@ class Observation:
 
 
 @dc.dataclass(frozen=True)
-class Action:
+class Action(_Immutable):
     """One sub-goal in language, with the fields embedded backends may read.
 
     `text` is what a real video or language model sees. The structured
@@ -108,7 +124,7 @@ class Action:
 
 
 @dc.dataclass(frozen=True)
-class GeneratedVideo:
+class GeneratedVideo(_Immutable):
     """A rollout of a video model.
 
     `hidden` carries the declared side channels that only embedded
@@ -142,7 +158,7 @@ class GeneratedVideo:
 
 
 @dc.dataclass(frozen=True)
-class ObjectFlow:
+class ObjectFlow(_Immutable):
     """3D tracks of points on the track object, in the camera frame."""
 
     points_C: np.ndarray  # T x M x 3 metres
@@ -174,7 +190,7 @@ def fingertip_index(finger: str) -> int:
 
 
 @dc.dataclass(frozen=True)
-class HandTrack:
+class HandTrack(_Immutable):
     """A hand's 21 keypoints per frame, in 3D (camera frame) and in pixels."""
 
     keypoints_C: np.ndarray  # T x 21 x 3 metres (relative scale allowed)
@@ -203,7 +219,7 @@ class MotionSourceKind(str, enum.Enum):
 
 
 @dc.dataclass(frozen=True)
-class GripperSchedule:
+class GripperSchedule(_Immutable):
     """Gripper openings (metres between the pads) over time.
 
     The opening holds its value from each time until the next; before the
@@ -227,7 +243,7 @@ class GripperSchedule:
 
 
 @dc.dataclass(frozen=True)
-class PoseTrajectory:
+class PoseTrajectory(_Immutable):
     """An end-effector pose path X_WE(t) with a gripper schedule.
 
     This is what the differential-IK trajectory source tracks. `id` tells a
@@ -261,7 +277,7 @@ class PoseTrajectory:
 
 
 @dc.dataclass(frozen=True)
-class GroundedMotion:
+class GroundedMotion(_Immutable):
     """A reference video grounded into robot motion, or the reason it wasn't.
 
     `X_OE` is the grasp (end-effector frame E in the track object's frame O)
@@ -319,7 +335,7 @@ class FailureMode(str, enum.Enum):
 
 
 @dc.dataclass(frozen=True)
-class Verdict:
+class Verdict(_Immutable):
     """The critic's judgement of one executed step."""
 
     success: bool
@@ -339,7 +355,7 @@ class RecoveryMode(str, enum.Enum):
 
 
 @dc.dataclass(frozen=True)
-class RecoveryChoice:
+class RecoveryChoice(_Immutable):
     """What to do after a failed step."""
 
     mode: RecoveryMode

@@ -213,8 +213,9 @@ def test_object_poses_from_flow_marks_a_lost_frame_invalid():
 def test_rotation_angles_known_answers():
     """Adjacent rotation angles of 10 and 50 degree steps, and the max."""
     motions = np.tile(np.eye(4), (3, 1, 1))
-    motions[1, :3, :3] = Rotation.from_rotvec([0, 0, np.deg2rad(10)]).as_matrix()
-    motions[2, :3, :3] = Rotation.from_rotvec([0, 0, np.deg2rad(60)]).as_matrix()
+    for frame, degrees in ((1, 10.0), (2, 60.0)):
+        motions[frame, :3, :3] = Rotation.from_rotvec(
+            [0.0, 0.0, np.deg2rad(degrees)]).as_matrix()
     np.testing.assert_allclose(np.rad2deg(adjacent_rotation_angles(motions)),
                                [10.0, 50.0], atol=1e-9)
     assert np.rad2deg(max_adjacent_rotation_angle(motions)) == pytest.approx(

@@ -327,17 +327,19 @@ Franka Hand convention is rpy 0 0 -pi/4, hardware.md section 1).
          fr3_base     = link0 link1 link2
          fr3_shoulder = link1 link2 link3
          fr3_upperarm = link2 link3 link4
+         fr3_elbow    = link3 link4 link5
          fr3_wrist    = link4 link5 link6 link7 link8
        Why: sampling 300 random configurations within the limits, the only
        capsule pair at most two joints apart that ever overlapped was
        link1-link3 (24% of samples: the L1 and L3 capsules meet at the
        shoulder when joint 2 is bent far; the joint-2 limit, not the
        geometry, keeps the real links apart). The other windowed pairs
-       never overlapped (closest: link5-link7 +3 mm; drake-notes gotcha 8
-       saw link5-link7 contact with cruder spheres), so filtering them only
-       guards against approximation error. Links further apart (e.g.
-       link1/link0 vs link5/6/7, link2 vs link5/6, link3 vs link5/6/7)
-       still collide, so the arm cannot fold into itself or its base.
+       never overlapped (closest: link5-link7 +3 mm, link3-link5 +29 mm;
+       drake-notes gotcha 8 saw link5-link7 contact with cruder spheres), so
+       filtering them only guards against approximation error. Links
+       further apart (link0 vs link3..7, link1 vs link4..7, link2 vs
+       link5..7, link3 vs link6/7) still collide, so the arm cannot fold
+       into itself or its base.
        =================================================================== -->
 
   <drake:collision_filter_group name="fr3_base">
@@ -357,6 +359,12 @@ Franka Hand convention is rpy 0 0 -pi/4, hardware.md section 1).
     <drake:member link="fr3_link3"/>
     <drake:member link="fr3_link4"/>
     <drake:ignored_collision_filter_group name="fr3_upperarm"/>
+  </drake:collision_filter_group>
+  <drake:collision_filter_group name="fr3_elbow">
+    <drake:member link="fr3_link3"/>
+    <drake:member link="fr3_link4"/>
+    <drake:member link="fr3_link5"/>
+    <drake:ignored_collision_filter_group name="fr3_elbow"/>
   </drake:collision_filter_group>
   <drake:collision_filter_group name="fr3_wrist">
     <drake:member link="fr3_link4"/>

@@ -104,11 +104,11 @@ face; width across the open fingers 0.1486 (datasheet).
       <geometry><box size="0.062 0.092 0.012"/></geometry>
       <material name="robotiq_dark_grey"/>
     </visual>
-    <collision>
+    <collision name="coupling">
       <origin xyz="0 0 0.00725" rpy="0 0 0"/>
       <geometry><cylinder radius="0.0375" length="0.0095"/></geometry>
     </collision>
-    <collision>
+    <collision name="housing">
       <origin xyz="0 0 0.0485" rpy="0 0 0"/>
       <geometry><box size="0.06 0.09 0.073"/></geometry>
     </collision>
@@ -158,7 +158,7 @@ face; width across the open fingers 0.1486 (datasheet).
         <drake:relaxation_time value="0.01"/>
       </drake:proximity_properties>
     </collision>
-    <collision>
+    <collision name="left_tip">
       <origin xyz="0 0.013 0.00315" rpy="0 0 0"/>
       <geometry><box size="0.022 0.010 0.0363"/></geometry>
       <drake:proximity_properties>
@@ -169,7 +169,7 @@ face; width across the open fingers 0.1486 (datasheet).
         <drake:relaxation_time value="0.01"/>
       </drake:proximity_properties>
     </collision>
-    <collision>
+    <collision name="left_linkage">
       <origin xyz="0 0.0219 -0.03575" rpy="0 0 0"/>
       <geometry><box size="0.022 0.0198 0.0415"/></geometry>
       <drake:proximity_properties>
@@ -214,7 +214,7 @@ face; width across the open fingers 0.1486 (datasheet).
         <drake:relaxation_time value="0.01"/>
       </drake:proximity_properties>
     </collision>
-    <collision>
+    <collision name="right_tip">
       <origin xyz="0 -0.013 0.00315" rpy="0 0 0"/>
       <geometry><box size="0.022 0.010 0.0363"/></geometry>
       <drake:proximity_properties>
@@ -225,7 +225,7 @@ face; width across the open fingers 0.1486 (datasheet).
         <drake:relaxation_time value="0.01"/>
       </drake:proximity_properties>
     </collision>
-    <collision>
+    <collision name="right_linkage">
       <origin xyz="0 -0.0219 -0.03575" rpy="0 0 0"/>
       <geometry><box size="0.022 0.0198 0.0415"/></geometry>
       <drake:proximity_properties>

@@ -417,8 +417,9 @@ def object_poses_from_flow(
 def adjacent_rotation_angles(motions) -> np.ndarray:
     """Rotation angles (radians) between adjacent frames, T-1 values.
 
-    For motions T_0t (... relative to frame 0) the adjacent rotation is
-    R_t R_{t-1}^T, the same in any frame the motions share.
+    For motions T_0t relative to frame 0 (T x 4 x 4) the adjacent rotation
+    is R_t R_{t-1}^T, whose angle does not depend on the frame the motions
+    are expressed in.
     """
     X = as_float_array(motions, "motions")
     require_shape(X, "motions", (None, 4, 4))

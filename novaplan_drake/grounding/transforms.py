@@ -172,6 +172,22 @@ def world_poses_from_camera_deltas(deltas_C, X_WC: RigidTransform,
     return array_to_rigid_transforms(poses)
 
 
+def world_poses_to_camera_deltas(X_WB, X_WC: RigidTransform) -> np.ndarray:
+    """The inverse of world_poses_from_camera_deltas: camera-frame deltas.
+
+    delta_C[k] = X_CW X_WB[k] X_WB[k-1]^-1 X_WC, delta_C[0] = I. With it a
+    GroundedMotion's X_WE path is written as relative_ee_transforms.npy;
+    executing the file from X_WE[0] gives the path back (to rounding).
+    """
+    poses = check_rigid_transforms(X_WB, "X_WB")
+    deltas_W = absolute_to_relative_transforms(poses)
+    X_WC_matrix = X_WC.GetAsMatrix4()
+    deltas_C = inverse_rigid(X_WC_matrix)[np.newaxis] @ deltas_W @ \
+        X_WC_matrix[np.newaxis]
+    deltas_C[0] = np.eye(4)
+    return deltas_C
+
+
 def sha256_of_file(path) -> str:
     """Lowercase hex SHA-256 of a file's bytes (observation request field
     relative_ee_transforms_sha256)."""

@@ -4,12 +4,13 @@ Each client speaks one service's documented contract
 (shared/facts/novaplan-interop.md) and implements the protocols of
 novaplan_drake.backends.protocols that the service can serve:
 
-| Service (default URL)                | Client                   | Protocols |
-|--------------------------------------|--------------------------|-----------|
-| video, Wan 2.2 (127.0.0.1:7000)      | RemoteVideoGenerator     | VideoGenerator |
-| object flow, MoGe2 + SAM3 + TAPIP3D  | RemoteObjectFlowClient   | DepthEstimator, Segmenter, PointTracker3D |
-| (127.0.0.1:7001)                     |                          | |
-| hand flow, HaMeR (127.0.0.1:8080)    | RemoteHandPoseEstimator  | HandPoseEstimator |
+- the video service (Wan 2.2, 127.0.0.1:7000): RemoteVideoGenerator is a
+  VideoGenerator (VideoServiceClient speaks the endpoints);
+- the object-flow service (MoGe2 + SAM3 + TAPIP3D, 127.0.0.1:7001):
+  RemoteObjectFlowClient is a DepthEstimator, a Segmenter and a
+  PointTracker3D, all served by one depth job + flow job per video;
+- the hand-flow service (HaMeR, 127.0.0.1:8080/predict):
+  RemoteHandPoseEstimator is a HandPoseEstimator.
 
 No service serves the 2D PointTracker (the video service's selection flow
 is a picture, not numbers) or the GraspProposer. Each client takes a config

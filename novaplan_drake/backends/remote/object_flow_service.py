@@ -223,6 +223,11 @@ def _digest(*arrays) -> str:
     return digest.hexdigest()
 
 
+def _intrinsics_list(intrinsics: CameraIntrinsics) -> list:
+    """[fx, fy, cx, cy], the services' intrinsics field."""
+    return [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]
+
+
 def _intrinsics_for_video(observation: Observation,
                           frames: np.ndarray) -> CameraIntrinsics:
     # The service reads the intrinsics in the video's pixel grid and never
@@ -238,9 +243,8 @@ def _run_keys(frames: np.ndarray, observation: Observation):
     """The video intrinsics and the cache keys of a video and of the
     conditioning frame a service run depends on."""
     intrinsics = _intrinsics_for_video(observation, frames)
-    conditioning_key = _digest(
-        observation.depth, np.array([intrinsics.fx, intrinsics.fy,
-                                     intrinsics.cx, intrinsics.cy]))
+    conditioning_key = _digest(observation.depth,
+                               np.array(_intrinsics_list(intrinsics)))
     return intrinsics, _digest(frames), conditioning_key
 
 
@@ -283,8 +287,7 @@ class RemoteObjectFlowClient:
             "task": "depth_estimation",
             "video_mp4_base64": media.to_base64(video_mp4),
             "depth_prior_base64": media.to_base64(depth_prior_png),
-            "intrinsics": [intrinsics.fx, intrinsics.fy, intrinsics.cx,
-                           intrinsics.cy],
+            "intrinsics": _intrinsics_list(intrinsics),
             "depth_factor": config.depth_prior_metres_per_unit,
             "return_depth_video": config.return_depth_video,
             "enable_cvd": config.enable_cvd,
@@ -307,8 +310,7 @@ class RemoteObjectFlowClient:
         request = {
             "task": "flow_extraction",
             "video_mp4_base64": media.to_base64(video_mp4),
-            "intrinsics": [intrinsics.fx, intrinsics.fy, intrinsics.cx,
-                           intrinsics.cy],
+            "intrinsics": _intrinsics_list(intrinsics),
             "mask_prompt": mask_prompt,
             "resolution_factor": config.resolution_factor,
             "query_grid_size": config.query_grid_size,
@@ -357,12 +359,11 @@ class RemoteObjectFlowClient:
                     job_id=job_id)
             self._sleep(self.config.poll_interval_s)
 
-    def fetch_result(self, job_id: str, name: str, *,
-                     expected: bool) -> bytes | None:
-        """GET /result/{id}/{name}; None when absent (404 or empty). An
-        expected result is retried, then its absence is an error."""
+    def fetch_result(self, job_id: str, name: str) -> bytes:
+        """GET /result/{id}/{name} of a result the job says it has; a 404
+        or empty reply is retried (NovaPlan retries 4 x), then an error."""
         endpoint = f"GET /result/<job_id>/{name}"
-        attempts = self.config.result_fetch_attempts if expected else 1
+        attempts = max(self.config.result_fetch_attempts, 1)
         for attempt in range(attempts):
             response = self._http.request(
                 "GET", f"/result/{job_id}/{name}", accept_statuses=(404,),
@@ -371,18 +372,14 @@ class RemoteObjectFlowClient:
                 return response.content
             if attempt + 1 < attempts:
                 self._sleep(self.config.result_fetch_retry_s)
-        if expected:
-            raise BackendResponseError(
-                SERVICE_NAME, endpoint,
-                f"result '{name}' is missing although the job completed",
-                status=response.status_code, job_id=job_id)
-        return None
+        raise BackendResponseError(
+            SERVICE_NAME, endpoint,
+            f"result '{name}' is missing although the job completed",
+            status=response.status_code, job_id=job_id)
 
-    def fetch_array(self, job_id: str, name: str, *,
-                    expected: bool) -> np.ndarray | None:
-        data = self.fetch_result(job_id, name, expected=expected)
-        if data is None:
-            return None
+    def fetch_array(self, job_id: str, name: str) -> np.ndarray:
+        """A result array, loaded without pickle."""
+        data = self.fetch_result(job_id, name)
         try:
             return media.load_npy(data)
         except ValueError as e:
@@ -396,9 +393,8 @@ class RemoteObjectFlowClient:
                            video_intrinsics: CameraIntrinsics
                            ) -> ObjectFlowServiceResult:
         """Downloads and checks the arrays of a completed flow job."""
-        coords = self.fetch_array(job_id, "coords_3d", expected=True)
-        visibilities = self.fetch_array(job_id, "visibilities",
-                                        expected=True)
+        coords = self.fetch_array(job_id, "coords_3d")
+        visibilities = self.fetch_array(job_id, "visibilities")
         if not (coords.ndim == 3 and coords.shape[2] == 3):
             raise BackendResponseError(
                 SERVICE_NAME, "GET /result/<job_id>/coords_3d",
@@ -413,13 +409,35 @@ class RemoteObjectFlowClient:
             # The service thresholds already (at vis_threshold); a numeric
             # reply is read with the pipeline's 0.5 rule.
             visibilities = visibilities > 0.5
+        # The status flags each auxiliary result the job holds (interop
+        # 3.1); an unflagged one is absent, not worth a request.
         auxiliary = {
-            name: self.fetch_array(job_id, name,
-                                   expected=bool(status.get(f"has_{name}")))
+            name: (self.fetch_array(job_id, name)
+                   if status.get(f"has_{name}") else None)
             for name in _AUXILIARY_ARRAYS}
+        num_frames, num_points = coords.shape[:2]
+        # Sizes per axis (None: any) from interop 3.4.
+        expected_shapes = {
+            "query_points": (num_points, 4),
+            "depths": (num_frames, None, None),
+            "intrinsics": (num_frames, 3, 3),
+            "extrinsics": (num_frames, 4, 4),
+            "mask_orig": (num_frames, None, None),
+            "mask_scaled": (num_frames, None, None),
+        }
+        for name, array in auxiliary.items():
+            expected = expected_shapes[name]
+            if array is not None and (array.ndim != len(expected) or any(
+                    size is not None and size != actual
+                    for size, actual in zip(expected, array.shape))):
+                raise BackendResponseError(
+                    SERVICE_NAME, f"GET /result/<job_id>/{name}",
+                    f"result '{name}' has shape {array.shape}, expected "
+                    f"{tuple('*' if n is None else n for n in expected)}",
+                    job_id=job_id)
         flow_image = None
         if status.get("has_flow_image"):
-            png = self.fetch_result(job_id, "flow", expected=True)
+            png = self.fetch_result(job_id, "flow")
             try:
                 flow_image = media.decode_image_rgb(png)
             except ValueError as e:

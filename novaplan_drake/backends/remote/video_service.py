@@ -246,10 +246,10 @@ class VideoServiceClient:
                 if state == "completed":
                     outcomes[job_id] = status
                 elif state == "failed":
+                    error = status.get("error") or "(no error text)"
                     outcomes[job_id] = BackendJobFailedError(
                         SERVICE_NAME, "GET /status/<job_id>",
-                        f"job failed: {status.get('error') or '(no error text)'}",
-                        job_id=job_id)
+                        f"job failed: {error}", job_id=job_id)
                 elif state == "not_found":
                     outcomes[job_id] = BackendResponseError(
                         SERVICE_NAME, "GET /status/<job_id>",
@@ -507,36 +507,39 @@ class RemoteVideoGenerator:
             for rollout_seed in seeds]
         outcomes = self.client.run_jobs(requests)
 
-        conditioning = ((first_rgb,) if last_frame is None
-                        else (first_rgb, last_frame))
-        videos, failures, first_error = [], {}, None
+        decoded, failures, first_error = {}, {}, None
         for index, outcome in enumerate(outcomes):
             if not isinstance(outcome, BackendError):
                 try:
-                    videos.append(self._to_generated_video(
-                        outcome, index=index, seed=seeds[index], mode=mode,
-                        prompt=prompt, conditioning=conditioning))
+                    decoded[index] = self._decode_output(outcome, index=index,
+                                                         mode=mode)
                     continue
                 except BackendError as e:
                     outcome = e
             failures[index] = str(outcome)
             first_error = first_error or outcome
-        if not videos:
+        if not decoded:
             reason = "; ".join(f"rollout {i}: {text}"
                                for i, text in failures.items())
             raise type(first_error)(
                 first_error.service, first_error.endpoint,
                 f"no rollout succeeded ({reason})",
                 status=first_error.status, job_id=first_error.job_id)
+        conditioning = ((first_rgb,) if last_frame is None
+                        else (first_rgb, last_frame))
         # Each video says which of its siblings failed, so a partial batch
         # loses nothing.
-        for video in videos:
-            video.metadata["batch_failures"] = dict(failures)
-        return videos
+        return [
+            GeneratedVideo(
+                frames=frames, fps=float(config.fps), prompt=prompt,
+                seed=seeds[index], backend=config.backend_name,
+                conditioning_frames=conditioning,
+                metadata={**metadata, "batch_failures": dict(failures)})
+            for index, (frames, metadata) in decoded.items()]
 
-    def _to_generated_video(self, output: VideoJobOutput, *, index: int,
-                            seed: int, mode: str, prompt: str,
-                            conditioning: tuple) -> GeneratedVideo:
+    def _decode_output(self, output: VideoJobOutput, *, index: int,
+                       mode: str) -> tuple[np.ndarray, dict]:
+        """The frames and metadata of one finished rollout job."""
         endpoint = ("GET /result/<job_id>/binary" if mode == MODE_GENERATE_ONLY
                     else "GET /result/<job_id>/all")
         if not output.videos_mp4:
@@ -567,7 +570,4 @@ class RemoteVideoGenerator:
                                        f"video: {e}",
                                        job_id=output.job_id) from None
         metadata["container_fps"] = container_fps
-        return GeneratedVideo(
-            frames=frames, fps=float(self.config.fps), prompt=prompt,
-            seed=seed, backend=self.config.backend_name,
-            conditioning_frames=conditioning, metadata=metadata)
+        return frames, metadata
