@@ -498,7 +498,8 @@ def block_uv_rects():
     rects = []
     for face in range(6):
         col, row = face % 3, face // 3
-        u0, u1 = (col * BLOCK_TILE + 0.5) / w, ((col + 1) * BLOCK_TILE - 0.5) / w
+        u0 = (col * BLOCK_TILE + 0.5) / w
+        u1 = ((col + 1) * BLOCK_TILE - 0.5) / w
         # OBJ v runs upward; image rows run downward.
         v1 = 1.0 - (row * BLOCK_TILE + 0.5) / h
         v0 = 1.0 - ((row + 1) * BLOCK_TILE - 0.5) / h
@@ -725,6 +726,11 @@ def generate_files():
 
 
 def main():
+    # Face counts and extents of the FR3 shells, as a check on the shapes.
+    for index, mesh in fr3_link_meshes().items():
+        shell = mesh.to_trimesh()
+        print(f"fr3_link{index}: {len(shell.faces)} faces, bounds "
+              f"{np.round(shell.bounds, 3).tolist()}")
     files = generate_files()
     for relative, data in sorted(files.items()):
         path = MODELS_DIR / relative

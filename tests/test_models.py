@@ -368,7 +368,8 @@ class TestGripper(unittest.TestCase):
     def test_tcp_frame(self):
         """robotiq_tcp is 0.154 m from robotiq_mount along +z, axes aligned."""
         X_MT = self.plant.CalcRelativeTransform(
-            self.scene.plant_context, self.plant.GetFrameByName("robotiq_mount"),
+            self.scene.plant_context,
+            self.plant.GetFrameByName("robotiq_mount"),
             self.plant.GetFrameByName("robotiq_tcp"))
         np.testing.assert_allclose(X_MT.translation(), [0, 0, 0.154],
                                    atol=1e-12)
@@ -400,6 +401,27 @@ class TestGripper(unittest.TestCase):
         simulator.AdvanceTo(0.1)
         left, right = self.plant.GetPositions(plant_context)
         self.assertAlmostEqual(left, 0.0425, delta=1e-4)  # at the stop
+        self.assertAlmostEqual(right, left, delta=1e-5)
+
+    def test_pads_hold_a_block(self):
+        """Pointing down and closed on a block with the datasheet's minimum
+        grip force (20 N), the pads hold it: it slides < 2 mm in 1 s."""
+        X_WM = RigidTransform(RollPitchYaw(np.pi, 0, 0), [0, 0, 0.3])
+        scene = _Scene([GRIPPER_URL, PACKAGE + "scene/block_red.sdf"],
+                       time_step=1e-3, sap=True,
+                       welds=[("world", "robotiq_mount", X_WM)])
+        plant, context = scene.plant, scene.plant_context
+        block = plant.GetBodyByName("block_red")
+        p_WTcp = [0, 0, 0.3 - 0.154]
+        plant.SetFreeBodyPose(context, block, RigidTransform(p_WTcp))
+        gripper = plant.GetModelInstanceByName("robotiq_2f85")
+        plant.get_actuation_input_port(gripper).FixValue(context, [20.0])
+        Simulator(scene.diagram, scene.context).AdvanceTo(1.0)
+        p_WB = plant.EvalBodyPoseInWorld(context, block).translation()
+        self.assertLess(np.linalg.norm(p_WB - p_WTcp), 2e-3)
+        left, right = plant.GetPositions(context, gripper)
+        # Squeezed: the pad gap is a little under the block's 0.0508.
+        self.assertAlmostEqual(0.085 - 2 * left, 0.0508, delta=1e-3)
         self.assertAlmostEqual(right, left, delta=1e-5)
 
     def test_pad_friction(self):
@@ -441,7 +463,8 @@ class TestCameraAndStand(unittest.TestCase):
                        welds=[("world", "camera_stand_base",
                                RigidTransform())])
         X_BT = scene.plant.CalcRelativeTransform(
-            scene.plant_context, scene.plant.GetFrameByName("camera_stand_base"),
+            scene.plant_context,
+            scene.plant.GetFrameByName("camera_stand_base"),
             scene.plant.GetFrameByName("camera_stand_top"))
         np.testing.assert_allclose(X_BT.translation(), [0, 0, 1.2])
 
@@ -495,7 +518,8 @@ class TestTableAndBlocks(unittest.TestCase):
         bodies = []
         for text in sdf_texts:
             model, = parser.AddModelsFromString(text, "sdf")
-            bodies.append(plant.GetBodyByName(plant.GetModelInstanceName(model)))
+            name = plant.GetModelInstanceName(model)
+            bodies.append(plant.GetBodyByName(name))
         plant.Finalize()
         diagram = builder.Build()
         simulator = Simulator(diagram)

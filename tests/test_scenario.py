@@ -132,6 +132,41 @@ class TestStationBuild(unittest.TestCase):
         self.assertTrue(np.all(depth.data[valid] >= 0.52 - 0.1))
         self.assertGreater(rgb.data[:, :, :3].std(), 5.0)
 
+    def test_gripper_force_limit_and_gains(self):
+        """The gripper's PD actuator gets the driver's gains and force limit."""
+        scenario = load_scenario(filename=TEST_SCENARIOS,
+                                 scenario_name="OneOfEverything")
+        plant = station_plant(MakeStation(scenario))
+        gripper = plant.GetModelInstanceByName("robotiq_2f85")
+        (index,) = plant.GetJointActuatorIndices(gripper)
+        actuator = plant.get_joint_actuator(index)
+        self.assertEqual(actuator.joint().name(), "left_finger_joint")
+        self.assertEqual(actuator.effort_limit(), 40.0)
+        self.assertEqual(actuator.get_controller_gains().p, 2000.0)
+        self.assertTrue(actuator.has_controller())
+
+    def test_gripper_closes_to_the_command(self):
+        """A closing command moves both fingers together, rate-limited."""
+        scenario = load_scenario(filename="scenarios.yaml",
+                                 scenario_name="Station",
+                                 scenario_text="{cameras: {}}")
+        station = MakeStation(scenario)
+        context = station.CreateDefaultContext()
+        plant = station_plant(station)
+        station.GetInputPort("fr3.actuation").FixValue(context, np.zeros(7))
+        station.GetInputPort("gripper.position").FixValue(context, [0.03])
+        simulator = Simulator(station, context)
+        simulator.AdvanceTo(0.2)
+        opening = station.GetOutputPort("gripper.state").Eval(context)[0]
+        # 0.15 m/s for 0.2 s: not yet at 0.03 (from 0.085).
+        self.assertGreater(opening, 0.085 - 0.15 * 0.2 - 0.002)
+        simulator.AdvanceTo(0.8)
+        opening = station.GetOutputPort("gripper.state").Eval(context)[0]
+        self.assertAlmostEqual(opening, 0.03, delta=1e-3)
+        q = plant.GetPositions(plant.GetMyContextFromRoot(context),
+                               plant.GetModelInstanceByName("robotiq_2f85"))
+        self.assertAlmostEqual(q[0], q[1], delta=1e-4)
+
     def test_joint_position_out_of_limits_is_named(self):
         """An initial arm position beyond a limit names the joint."""
         scenario = load_scenario(
