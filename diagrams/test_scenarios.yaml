@@ -27,6 +27,7 @@ OneOfEverything:
           translation: [0.45, 0.0, 0.0254]
           rotation: !Rpy { deg: [0.0, 0.0, 20.0] }
   arm_model: fr3
+  arm_mount_model: table
   model_drivers:
     fr3: !JointImpedanceDriver
       stiffness: [600, 600, 600, 600, 250, 150, 50]

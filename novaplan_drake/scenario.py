@@ -158,6 +158,12 @@ class Scenario:
     # The name of the arm's model instance in the directives.
     arm_model: str = "fr3"
 
+    # The model the arm's base stands on (empty for none). franka_
+    # description's capsule of fr3_link1 reaches 6 cm below the base, into
+    # any surface the arm is bolted to; contacts between that surface and
+    # fr3_link0/fr3_link1 are filtered.
+    arm_mount_model: str = "table"
+
     # Driver configurations, keyed by model instance name.
     model_drivers: dict[str, typing.Union[
         JointImpedanceDriver, GripperDriver]] = dc.field(

@@ -131,6 +131,20 @@ def _configure_gripper_actuator(plant, model_instance, config: GripperDriver):
     actuator.set_effort_limit(config.max_force)
 
 
+def _filter_arm_mount_collisions(plant, scene_graph, arm, mount):
+    base_geometries = GeometrySet()
+    for name in ("fr3_link0", "fr3_link1"):
+        base_geometries.Add(plant.GetCollisionGeometriesForBody(
+            plant.GetBodyByName(name, arm)))
+    mount_geometries = GeometrySet()
+    for body_index in plant.GetBodyIndices(mount):
+        mount_geometries.Add(plant.GetCollisionGeometriesForBody(
+            plant.get_body(body_index)))
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeBetween(base_geometries,
+                                                    mount_geometries))
+
+
 def _filter_gripper_arm_collisions(plant, scene_graph, arm, gripper,
                                    flange_body_names):
     # The gripper is bolted to the flange: its base and the wrist links
@@ -262,6 +276,11 @@ def MakeStation(scenario: Scenario, meshcat=None) -> Diagram:
         _filter_gripper_arm_collisions(plant, scene_graph, arm, gripper,
                                        ["fr3_link6", "fr3_link7",
                                         "fr3_link8"])
+
+    if arm is not None and scenario.arm_mount_model:
+        mount = _model_instance(plant, scenario.arm_mount_model,
+                                "arm_mount_model")
+        _filter_arm_mount_collisions(plant, scene_graph, arm, mount)
 
     # LCM buses (memq://null unless the scenario asks for a real bus).
     lcm_buses = ApplyLcmBusConfig(lcm_buses=scenario.lcm_buses,

@@ -119,9 +119,8 @@ def test_requests_follow_novaplans_order_and_fields(service, client):
 
     (flow_request,) = service.requests_to("flow_job")
     flow_body = flow_request.body
-    depth_job_id = service.jobs and [
-        job_id for job_id, job in service.jobs.items()
-        if job["task"] == "depth_estimation"][0]
+    (depth_job_id,) = [job_id for job_id, job in service.jobs.items()
+                       if job["task"] == "depth_estimation"]
     assert flow_body["task"] == "flow_extraction"
     assert flow_body["depth_source_job_id"] == depth_job_id
     assert flow_body["start_index"] == 0

@@ -132,6 +132,19 @@ class TestStationBuild(unittest.TestCase):
         self.assertTrue(np.all(depth.data[valid] >= 0.52 - 0.1))
         self.assertGreater(rgb.data[:, :, :3].std(), 5.0)
 
+    def test_station_starts_without_contact(self):
+        """At the ready posture nothing touches (arm, gripper, table)."""
+        scenario = load_scenario(filename="scenarios.yaml",
+                                 scenario_name="Station",
+                                 scenario_text="{cameras: {}}")
+        station = MakeStation(scenario)
+        context = station.CreateDefaultContext()
+        query = station.GetOutputPort("query_object").Eval(context)
+        inspector = query.inspector()
+        pairs = [(inspector.GetName(p.id_A), inspector.GetName(p.id_B))
+                 for p in query.ComputePointPairPenetration()]
+        self.assertEqual(pairs, [])
+
     def test_gripper_force_limit_and_gains(self):
         """The gripper's PD actuator gets the driver's gains and force limit."""
         scenario = load_scenario(filename=TEST_SCENARIOS,

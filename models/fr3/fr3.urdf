@@ -49,6 +49,10 @@ Franka Hand convention is rpy 0 0 -pi/4, hardware.md section 1).
     <visual>
       <geometry><mesh filename="package://novaplan_models/fr3/meshes/fr3_link1.obj"/></geometry>
     </visual>
+    <!-- FD's capsule reaches 0.06 below the base's mounting surface (its
+         lower sphere is centred on it), so it always touches whatever the
+         arm stands on: the station must filter fr3_link1 against that
+         surface (fr3_link0 is welded like the table, so Drake filters it). -->
     <collision>
       <origin xyz="0 0 -0.1915" rpy="0 0 0"/>
       <geometry><drake:capsule radius="0.06" length="0.283"/></geometry>

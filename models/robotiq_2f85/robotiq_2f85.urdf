@@ -124,8 +124,9 @@ face; width across the open fingers 0.1486 (datasheet).
          linkage  stand-in for the outer links, y 0.012 .. 0.0318 (the
                   datasheet's 0.1486 m open width: 2 x (0.0425 + 0.0318)),
                   z from the housing (-0.0565) to the tip plate (-0.015).
-       Pads: MM friction 0.7 static / 0.6 dynamic. Stiffness 1e5 N/m keeps
-       the squeeze of a grasp at ~20 N to about 0.4 mm per pad. -->
+       Pads: MM friction 0.7 static / 0.6 dynamic. Point-contact stiffness
+       1e5 N/m: a 20 N grasp of a block sinks each pad ~0.2 mm into it
+       (test_models.py, test_pads_hold_a_block). -->
   <link name="left_finger">
     <inertial>
       <origin xyz="0 0.016 -0.012" rpy="0 0 0"/>
