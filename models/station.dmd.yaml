@@ -32,16 +32,17 @@ directives:
 - add_weld:
     parent: world
     child: camera_stand::camera_stand_base
-    # On the floor beside the table, its top at the camera's height.
+    # On the floor beside the table (its top plate is 1.2 m up), so the
+    # camera sits 0.55 m above the table top, in front of the arm.
     X_PC:
-      translation: [0.95, -0.35, -0.72]
+      translation: [1.0, -0.4, -0.67]
 - add_model:
     name: d455
     file: package://novaplan_models/d455/d455.urdf
 - add_weld:
-    parent: world
-    child: d455::d455_link
-    # 0.5 m above the table, looking down 36 degrees at (0.45, 0, 0.05).
+    parent: camera_stand::camera_stand_top
+    child: d455::d455_bottom_screw
+    # Tilted 29 degrees down and turned to look at (0.4, 0, 0.15) above
+    # the table, 0.82 m away: the workspace and the arm are in view.
     X_PC:
-      translation: [0.95, -0.35, 0.5]
-      rotation: !Rpy { deg: [0.0, 36.4, 145.0] }
+      rotation: !Rpy { deg: [0.0, 29.0, 146.3] }
