@@ -128,7 +128,9 @@ class TestStationBuild(unittest.TestCase):
         depth = station.GetOutputPort("scene_camera.depth_image").Eval(context)
         self.assertEqual((rgb.width(), rgb.height()), (640, 360))
         valid = np.isfinite(depth.data)
-        self.assertGreater(valid.mean(), 0.5)
+        # The table and the arm fill about half the view; the sky is a hole.
+        self.assertGreater(valid.mean(), 0.3)
+        self.assertLess(valid.mean(), 0.9)
         self.assertTrue(np.all(depth.data[valid] >= 0.52 - 0.1))
         self.assertGreater(rgb.data[:, :, :3].std(), 5.0)
 
