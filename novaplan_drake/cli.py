@@ -1,6 +1,7 @@
 """The `novaplan` command line.
 
     novaplan demo pick-place [--headless] [--seed N] [--record F] [--json]
+    novaplan imagine --action TEXT [--rollouts N] --out DIR
     novaplan bench station [--json]
     novaplan station run --scenario-file F --scenario-name N
 
@@ -64,6 +65,16 @@ def _station_run(args) -> int:
     return 0
 
 
+def _imagine(args) -> int:
+    from novaplan_drake.imagine import run_imagine
+    run_imagine(scenario_file=args.scenario_file,
+                scenario_name=args.scenario_name,
+                scenario_text=args.scenario_text, action_text=args.action,
+                rollouts=args.rollouts, out=args.out, seed=args.seed,
+                severity=args.severity)
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="novaplan",
@@ -88,6 +99,19 @@ def make_parser() -> argparse.ArgumentParser:
     pick_place.add_argument("--json", action="store_true",
                             help="print the result as one JSON line")
     pick_place.set_defaults(handler=_demo_pick_place)
+
+    imagine = commands.add_parser(
+        "imagine", help="render video rollouts of one action with the "
+                        "scenario's video backend (mp4 + contact sheet)")
+    _add_scenario_arguments(imagine, "PickPlace")
+    imagine.add_argument("--action", required=True,
+                         help='e.g. "put the red block on the blue block"')
+    imagine.add_argument("--rollouts", type=int, default=4)
+    imagine.add_argument("--seed", type=int, default=0)
+    imagine.add_argument("--severity", choices=["clean", "default", "hard"],
+                         help="override the twin's artifact severity")
+    imagine.add_argument("--out", required=True, help="output folder")
+    imagine.set_defaults(handler=_imagine)
 
     bench = commands.add_parser("bench", help="run a benchmark")
     benches = bench.add_subparsers(dest="bench", required=True)
@@ -119,10 +143,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(levelname)s %(name)s: %(message)s")
+    from novaplan_drake.language import ActionParseError
     from novaplan_drake.scenario import ScenarioError
     try:
         return args.handler(args)
-    except (ScenarioError, FileNotFoundError) as error:
+    except (ScenarioError, FileNotFoundError, ActionParseError) as error:
         print(f"novaplan: error: {error}", file=sys.stderr)
         return 2
 

@@ -21,6 +21,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from pydrake.systems.sensors import CameraConfig
 from pydrake.visualization import VisualizationConfig
 
+from novaplan_drake.backends.config import BackendsConfig
 from novaplan_drake.resources import find_scenario_file
 
 # The FR3 "ready" configuration that libfranka's examples move to
@@ -192,6 +193,9 @@ class Scenario:
 
     # The initial gripper opening in metres.
     initial_gripper_opening: float = 0.085
+
+    # Which implementation serves each model role (video, perception, ...).
+    backends: BackendsConfig = dc.field(default_factory=BackendsConfig)
 
 
 class ScenarioError(ValueError):

@@ -1,0 +1,206 @@
+"""A kinematic human hand: posture -> 21 keypoints and phalanx poses.
+
+The hand frame H has its origin at the wrist, x toward the fingers (wrist to
+the middle finger's MCP), z out of the palm (the palm side), y = z x x
+(toward the thumb for this right hand). Each finger is a planar chain in
+the x-z plane of H at its own y offset; flexion bends it toward +z. The
+thumb is a chain in a plane tilted toward the palm. Dimensions are an adult
+hand's (about 19 cm long, 8.5 cm wide).
+
+Everything here is pure geometry; `add_hand_to_plant` puts the hand's
+visual geometry (skin coloured capsules and a palm) into a plant as free
+bodies so a renderer can draw it.
+"""
+
+import dataclasses as dc
+
+import numpy as np
+from pydrake.geometry import Box, Capsule
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.tree import SpatialInertia, UnitInertia
+from scipy.optimize import least_squares
+
+from novaplan_drake.types import HAND_FINGERS, HAND_KEYPOINT_NAMES
+
+HAND_MODEL_NAME = "hand"
+SKIN_RGBA = np.array([0.87, 0.67, 0.55, 1.0])
+
+
+@dc.dataclass(frozen=True)
+class FingerGeometry:
+    name: str
+    p_HBase: tuple  # the MCP (thumb: CMC) joint in H
+    lengths: tuple  # proximal, middle, distal phalanx lengths, m
+    radius: float
+    # The plane of flexion: its in-plane "straight" direction and the
+    # direction flexion bends toward, both in H.
+    straight_H: tuple = (1.0, 0.0, 0.0)
+    bend_H: tuple = (0.0, 0.0, 1.0)
+
+
+def _unit(vector):
+    vector = np.asarray(vector, dtype=float)
+    return vector / np.linalg.norm(vector)
+
+
+FINGERS = (
+    FingerGeometry("thumb", (0.030, 0.032, 0.012), (0.046, 0.032, 0.028),
+                   0.0105, straight_H=tuple(_unit([0.80, 0.50, 0.33])),
+                   bend_H=tuple(_unit([0.10, -0.45, 0.89]))),
+    FingerGeometry("index", (0.092, 0.026, 0.0), (0.046, 0.027, 0.022),
+                   0.0090),
+    FingerGeometry("middle", (0.095, 0.004, 0.0), (0.050, 0.030, 0.023),
+                   0.0092),
+    FingerGeometry("ring", (0.090, -0.016, 0.0), (0.046, 0.028, 0.022),
+                   0.0087),
+    FingerGeometry("little", (0.082, -0.034, 0.0), (0.037, 0.021, 0.020),
+                   0.0078),
+)
+FINGER_BY_NAME = {finger.name: finger for finger in FINGERS}
+PALM_SIZE = (0.095, 0.082, 0.026)  # x (length), y (width), z (thickness)
+FOREARM_LENGTH = 0.26
+FOREARM_RADIUS = 0.03
+
+
+@dc.dataclass(frozen=True)
+class HandPosture:
+    """Flexion angles (radians) of each finger: (MCP, PIP, DIP).
+
+    `thumb_plane` optionally replaces the thumb's plane of flexion
+    (straight_H, bend_H): grasps aim the thumb at the object's near face.
+    """
+
+    angles: dict
+    thumb_plane: tuple | None = None
+
+    @staticmethod
+    def open(spread: float = 0.15, thumb_plane=None) -> "HandPosture":
+        return HandPosture({name: (spread, 0.2, 0.14)
+                            for name in HAND_FINGERS}, thumb_plane)
+
+    def interpolate(self, other: "HandPosture", s: float) -> "HandPosture":
+        return HandPosture({name: tuple(
+            (1 - s) * np.asarray(self.angles[name])
+            + s * np.asarray(other.angles[name])) for name in HAND_FINGERS},
+            other.thumb_plane or self.thumb_plane)
+
+    def finger(self, name: str) -> FingerGeometry:
+        finger = FINGER_BY_NAME[name]
+        if name == "thumb" and self.thumb_plane is not None:
+            straight, bend = self.thumb_plane
+            finger = dc.replace(finger, straight_H=tuple(straight),
+                                bend_H=tuple(bend))
+        return finger
+
+
+def finger_points_H(finger: FingerGeometry, angles) -> np.ndarray:
+    """The 4 keypoints (MCP, PIP, DIP, tip) of a finger in H (4 x 3)."""
+    straight, bend = np.asarray(finger.straight_H), np.asarray(finger.bend_H)
+    points = [np.asarray(finger.p_HBase, dtype=float)]
+    total = 0.0
+    for angle, length in zip(angles, finger.lengths):
+        total += angle
+        direction = np.cos(total) * straight + np.sin(total) * bend
+        points.append(points[-1] + length * direction)
+    return np.array(points)
+
+
+def keypoints_H(posture: HandPosture) -> np.ndarray:
+    """All 21 keypoints in H, in HAND_KEYPOINT_NAMES order."""
+    points = [np.zeros(3)]
+    for name in HAND_FINGERS:
+        points.extend(finger_points_H(posture.finger(name),
+                                      posture.angles[name]))
+    return np.array(points)
+
+
+def keypoints_W(X_WH: RigidTransform, posture: HandPosture) -> np.ndarray:
+    return (X_WH.rotation().matrix() @ keypoints_H(posture).T).T + (
+        X_WH.translation())
+
+
+def solve_finger_angles(finger: FingerGeometry, p_H_target,
+                        initial=(0.4, 0.6)) -> tuple:
+    """Flexion (MCP, PIP, DIP = 0.7 PIP) that puts the tip nearest a point.
+
+    The DIP is coupled to the PIP as in a human finger, leaving two degrees
+    of freedom; the angles stay within 0..1.7 rad.
+    """
+    target = np.asarray(p_H_target, dtype=float)
+
+    def residual(x):
+        angles = (x[0], x[1], 0.7 * x[1])
+        return finger_points_H(finger, angles)[-1] - target
+
+    solution = least_squares(residual, np.asarray(initial, dtype=float),
+                             bounds=([-0.3, 0.0], [1.7, 1.7]))
+    mcp, pip = solution.x
+    return (float(mcp), float(pip), float(0.7 * pip))
+
+
+def segment_pose(p_A, p_B) -> RigidTransform:
+    """A frame at the middle of segment AB with its z axis along AB."""
+    p_A, p_B = np.asarray(p_A), np.asarray(p_B)
+    axis = p_B - p_A
+    return RigidTransform(
+        RotationMatrix.MakeFromOneVector(axis / np.linalg.norm(axis), 2),
+        0.5 * (p_A + p_B))
+
+
+@dc.dataclass
+class HandBodies:
+    """The hand's bodies in a plant, by part name."""
+
+    model_instance: object
+    palm: object
+    forearm: object
+    phalanges: dict  # (finger, index 0..2) -> body
+
+
+def add_hand_to_plant(plant, name: str = HAND_MODEL_NAME) -> HandBodies:
+    """Adds the hand's visual geometry as free bodies (before Finalize).
+
+    The bodies have no collision geometry: the twin only renders them.
+    """
+    instance = plant.AddModelInstance(name)
+    tiny = SpatialInertia(1e-3, np.zeros(3), UnitInertia.SolidSphere(0.01))
+
+    def add_body(body_name, shape, X_BG=RigidTransform()):
+        body = plant.AddRigidBody(body_name, instance, tiny)
+        plant.RegisterVisualGeometry(body, X_BG, shape, body_name + "_visual",
+                                     SKIN_RGBA)
+        return body
+
+    palm = add_body("palm", Box(*PALM_SIZE),
+                    RigidTransform([PALM_SIZE[0] / 2, 0.0, 0.0]))
+    forearm = add_body("forearm", Capsule(FOREARM_RADIUS, FOREARM_LENGTH))
+    phalanges = {}
+    for finger in FINGERS:
+        for index, length in enumerate(finger.lengths):
+            phalanges[(finger.name, index)] = add_body(
+                f"{finger.name}_{index}",
+                Capsule(finger.radius, max(length - finger.radius, 1e-3)))
+    return HandBodies(instance, palm, forearm, phalanges)
+
+
+def hand_body_poses(bodies: HandBodies, X_WH: RigidTransform,
+                    posture: HandPosture) -> dict:
+    """World poses of every hand body for a hand pose and posture."""
+    points_W = keypoints_W(X_WH, posture)
+    poses = {bodies.palm: X_WH}
+    # The forearm leaves the wrist backwards and upwards (away from the
+    # palm side), as an arm reaching over a table does.
+    R_WH = X_WH.rotation().matrix()
+    direction = _unit(R_WH @ np.array([-0.85, 0.0, -0.52]))
+    p_start = X_WH.translation() + 0.01 * direction
+    poses[bodies.forearm] = segment_pose(
+        p_start, p_start + FOREARM_LENGTH * direction)
+    for finger_index, name in enumerate(HAND_FINGERS):
+        base = 1 + 4 * finger_index
+        for index in range(3):
+            poses[bodies.phalanges[(name, index)]] = segment_pose(
+                points_W[base + index], points_W[base + index + 1])
+    return poses
+
+
+assert len(HAND_KEYPOINT_NAMES) == 21

@@ -1,0 +1,952 @@
+"""The embedded video model: a digital twin that imagines with a human hand.
+
+No video model runs here, so `TwinVideoGenerator` imagines futures in a
+second plant and scene graph loaded with the scenario's own models, posed
+from a snapshot of the scene, in which a kinematic human hand (see
+`hand_model`) reaches, grasps, carries and releases the track object, or
+pushes it, and renders the result from the scene camera.
+
+The honesty boundary (shared/DESIGN.md section 5): this is the only module
+outside the benchmark's success predicates that reads simulator state, and
+only through a `SceneSnapshot` handed to it by a snapshot source the
+diagram builder wires in. What it writes for others is the video and its
+declared hidden channels (`hidden`); the artifacts it drew are recorded in
+`GeneratedVideo.metadata["artifacts"]` for tests and benchmarks, and the
+planner must not read them.
+
+The motion is built by pure functions (`plan_rollout`) from the snapshot,
+the Action's structured fields and a seeded generator; rendering is a thin
+layer over Drake's RgbdSensor.
+"""
+
+import collections
+import dataclasses as dc
+import hashlib
+import time
+
+import cv2
+import numpy as np
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    ClippingRange,
+    ColorRenderCamera,
+    Convex,
+    Cylinder,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    Mesh,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    Sphere,
+)
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.parsing import (
+    ModelDirectives,
+    Parser,
+    ProcessModelDirectives,
+)
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.multibody.tree import BodyIndex, ModelInstanceIndex
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
+
+from novaplan_drake.backends.embedded import hidden
+from novaplan_drake.backends.embedded.hand_model import (
+    FINGER_BY_NAME,
+    HAND_MODEL_NAME,
+    PALM_SIZE,
+    HandPosture,
+    add_hand_to_plant,
+    hand_body_poses,
+    keypoints_W,
+    solve_finger_angles,
+)
+from novaplan_drake.resources import configure_parser
+from novaplan_drake.types import (
+    Action,
+    CameraIntrinsics,
+    GeneratedVideo,
+    Observation,
+    _Immutable,
+    fingertip_index,
+)
+
+ARTIFACTS = ("placement_error", "wrong_object", "telekinesis",
+             "temporal_jitter", "geometric_warp", "hand_out_of_view",
+             "implausible_motion")
+
+# The chance that a rollout draws each artifact, by severity. "default" is
+# tuned so that about half the rollouts are clean, as with a good video
+# model; "hard" leaves about one in ten clean.
+SEVERITY_PROBABILITIES = {
+    "clean": dict.fromkeys(ARTIFACTS, 0.0),
+    "default": {"placement_error": 0.15, "wrong_object": 0.06,
+                "telekinesis": 0.06, "temporal_jitter": 0.08,
+                "geometric_warp": 0.06, "hand_out_of_view": 0.06,
+                "implausible_motion": 0.05},
+    "hard": {"placement_error": 0.35, "wrong_object": 0.15,
+             "telekinesis": 0.15, "temporal_jitter": 0.2,
+             "geometric_warp": 0.15, "hand_out_of_view": 0.15,
+             "implausible_motion": 0.12},
+}
+
+
+@dc.dataclass
+class TwinVideoConfig:
+    """Settings of the twin video model (scenario-configurable)."""
+
+    num_frames: int = 41
+    fps: float = 16.0
+    # The video's resolution; the camera's intrinsics are scaled to it.
+    width: int = 640
+    height: int = 360
+    # clean | default | hard, or "custom" with `artifact_probabilities`.
+    severity: str = "default"
+    artifact_probabilities: dict[str, float] = dc.field(default_factory=dict)
+    # Render depth and labels for the hidden channels (embedded perception
+    # needs them; a pure pixel consumer can turn them off).
+    render_hidden: bool = True
+    # Carry path: the object is lifted this high above its straight path.
+    lift_height: float = 0.08
+    # Clean rollouts still differ: the goal varies by up to this much (m).
+    goal_jitter: float = 0.002
+    # How many final frames to remember for first-last-frame requests.
+    memory_size: int = 256
+
+    def probabilities(self) -> dict:
+        if self.severity == "custom":
+            unknown = set(self.artifact_probabilities) - set(ARTIFACTS)
+            if unknown:
+                raise ValueError(f"TwinVideoConfig.artifact_probabilities: "
+                                 f"unknown artifacts {sorted(unknown)}")
+            return {name: float(self.artifact_probabilities.get(name, 0.0))
+                    for name in ARTIFACTS}
+        if self.severity not in SEVERITY_PROBABILITIES:
+            raise ValueError(f"TwinVideoConfig.severity must be one of "
+                             f"{sorted(SEVERITY_PROBABILITIES) + ['custom']}"
+                             f", got {self.severity!r}")
+        return SEVERITY_PROBABILITIES[self.severity]
+
+
+@dc.dataclass(frozen=True)
+class SceneSnapshot(_Immutable):
+    """The configuration of every model in the scene, by model name."""
+
+    positions_by_model: dict
+    time: float = 0.0
+
+
+class PlantSnapshotSource:
+    """Takes snapshots of a station plant in a (root) context.
+
+    The diagram builder makes one and calls `attach(root_context)` once the
+    simulator exists; the twin calls it while imagining. Nothing else should
+    hold one.
+    """
+
+    def __init__(self, plant):
+        self._plant = plant
+        self._root_context = None
+
+    def attach(self, root_context):
+        self._root_context = root_context
+
+    def __call__(self) -> SceneSnapshot:
+        if self._root_context is None:
+            raise RuntimeError("PlantSnapshotSource: attach(root_context) "
+                               "was never called")
+        plant = self._plant
+        context = plant.GetMyContextFromRoot(self._root_context)
+        positions = {}
+        for index in range(plant.num_model_instances()):
+            instance = ModelInstanceIndex(index)
+            if plant.num_positions(instance):
+                positions[plant.GetModelInstanceName(instance)] = np.array(
+                    plant.GetPositions(context, instance))
+        return SceneSnapshot(positions, self._root_context.get_time())
+
+
+# ----- geometry of the scene's objects -----------------------------------
+
+
+def _shape_corners(shape) -> np.ndarray:
+    """Points whose bounding box is the shape's (in the geometry frame)."""
+    if isinstance(shape, Box):
+        half = np.array([shape.width(), shape.depth(), shape.height()]) / 2
+    elif isinstance(shape, Sphere):
+        half = np.full(3, shape.radius())
+    elif isinstance(shape, Cylinder):
+        half = np.array([shape.radius(), shape.radius(),
+                         shape.length() / 2])
+    elif isinstance(shape, Capsule):
+        half = np.array([shape.radius(), shape.radius(),
+                         shape.length() / 2 + shape.radius()])
+    elif isinstance(shape, (Mesh, Convex)):
+        import trimesh
+        mesh = trimesh.load(shape.filename(), force="mesh")
+        return np.asarray(mesh.bounds) * shape.scale3()
+    else:
+        return np.zeros((1, 3))
+    return np.array([-half, half])
+
+
+def body_bounding_box(plant, scene_graph_inspector, body):
+    """(lower, upper) corners of the body's collision geometry in its frame."""
+    points = []
+    for geometry_id in plant.GetCollisionGeometriesForBody(body):
+        X_BG = scene_graph_inspector.GetPoseInFrame(geometry_id)
+        corners = _shape_corners(scene_graph_inspector.GetShape(geometry_id))
+        lower, upper = corners.min(axis=0), corners.max(axis=0)
+        for x in (lower[0], upper[0]):
+            for y in (lower[1], upper[1]):
+                for z in (lower[2], upper[2]):
+                    points.append(X_BG @ np.array([x, y, z]))
+    if not points:
+        return np.zeros(3), np.zeros(3)
+    points = np.array(points)
+    return points.min(axis=0), points.max(axis=0)
+
+
+@dc.dataclass(frozen=True)
+class SceneObject:
+    name: str  # model instance name (and body name)
+    X_WO: RigidTransform
+    lower_O: np.ndarray  # bounding box in the object frame
+    upper_O: np.ndarray
+    movable: bool = True  # a free body (welded objects are targets only)
+
+    @property
+    def half_extents(self) -> np.ndarray:
+        return 0.5 * (self.upper_O - self.lower_O)
+
+    def top_z(self) -> float:
+        corners = np.array([[x, y, z] for x in (self.lower_O[0],
+                                                self.upper_O[0])
+                            for y in (self.lower_O[1], self.upper_O[1])
+                            for z in (self.lower_O[2], self.upper_O[2])])
+        return float(np.max((self.X_WO @ corners.T)[2]))
+
+    def bottom_z(self) -> float:
+        corners = np.array([[x, y, z] for x in (self.lower_O[0],
+                                                self.upper_O[0])
+                            for y in (self.lower_O[1], self.upper_O[1])
+                            for z in (self.lower_O[2], self.upper_O[2])])
+        return float(np.min((self.X_WO @ corners.T)[2]))
+
+    def center_W(self) -> np.ndarray:
+        return self.X_WO @ (0.5 * (self.lower_O + self.upper_O))
+
+
+# ----- the imagined motion ------------------------------------------------
+
+
+@dc.dataclass
+class RolloutPlan:
+    """Per-frame poses of the hand and the moved object, and what was drawn.
+
+    Frame 0 is the conditioning image: the hand is not yet in view.
+    """
+
+    moved_object: str
+    X_WO: list  # per frame, the moved object's pose
+    X_WH: list  # per frame, the hand's pose (None: not in the scene)
+    postures: list  # per frame, HandPosture
+    hand_rendered: list  # per frame, bool
+    contact_finger: str
+    artifacts: list
+    frame_times: np.ndarray  # the imagined time each frame shows
+    warp: np.ndarray | None = None  # per frame 2x3 affine, or None
+    goal_X_WO: RigidTransform | None = None
+
+
+def _min_jerk(s):
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s ** 2)
+
+
+def _interpolate(X_a: RigidTransform, X_b: RigidTransform, s: float,
+                 lift: float = 0.0) -> RigidTransform:
+    p = (1 - s) * X_a.translation() + s * X_b.translation()
+    p = p + np.array([0, 0, lift * np.sin(np.pi * s)])
+    q = X_a.rotation().ToQuaternion().slerp(s, X_b.rotation().ToQuaternion())
+    return RigidTransform(RotationMatrix(q), p)
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
+    """Where the action puts the moved object (its frame's pose)."""
+    obj = objects[moved]
+    if action.target and action.target not in objects:
+        raise ValueError(f"Action.target {action.target!r} is not an object "
+                         f"of the scene (known: {sorted(objects)})")
+    target = objects.get(action.target)
+    relation = action.relation or ("on" if target is not None else "")
+    # Keep the object's upright orientation; turn it to the nearest 90
+    # degrees of the target's yaw (as a person squaring a stack would).
+    yaw = RollPitchYaw(obj.X_WO.rotation()).yaw_angle()
+    if target is not None:
+        target_yaw = RollPitchYaw(target.X_WO.rotation()).yaw_angle()
+        yaw = target_yaw + np.round((yaw - target_yaw) / (np.pi / 2)) * (
+            np.pi / 2)
+    R_goal = RotationMatrix.MakeZRotation(yaw)
+    center_offset_O = 0.5 * (obj.lower_O + obj.upper_O)
+    half_height = obj.half_extents[2]
+    if target is None:
+        if action.verb in ("lift", "pick", "pick_up"):
+            p = obj.center_W() + [0, 0, 0.12]
+        else:
+            raise ValueError(f"Action {action.text!r} has no target to move "
+                             f"the object to")
+    elif relation == "on":
+        p = np.append(target.center_W()[:2], target.top_z() + half_height)
+    elif relation == "in":
+        floor = target.bottom_z() + 0.005
+        p = np.append(target.center_W()[:2], floor + half_height)
+    elif relation in ("beside", "left_of", "right_of", "in_front_of",
+                      "behind", "toward"):
+        directions = {"left_of": [0, 1, 0], "right_of": [0, -1, 0],
+                      "in_front_of": [1, 0, 0], "behind": [-1, 0, 0]}
+        if relation in directions:
+            direction = np.array(directions[relation], dtype=float)
+        else:
+            direction = obj.center_W() - target.center_W()
+            direction[2] = 0
+            direction = _unit(direction)
+        gap = (target.half_extents[:2].max() + obj.half_extents[:2].max()
+               + (0.0 if relation == "toward" else 0.02))
+        p = target.center_W() + gap * direction
+        p[2] = target.bottom_z() + half_height
+    else:
+        raise ValueError(f"Action.relation {relation!r} is not understood "
+                         f"by the twin video model")
+    p = np.asarray(p, dtype=float)
+    # p is where the object's bounding-box centre goes.
+    return RigidTransform(R_goal, p - R_goal @ center_offset_O)
+
+
+def _grasp_frame(obj: SceneObject, generator, X_WCamera: RigidTransform):
+    """A top-down pinch grasp: hand frame axes and the contact geometry.
+
+    The fingers point along one of the object's horizontal face normals,
+    chosen among those pointing toward the camera, so the forearm reaches
+    in from behind the object rather than hiding it, with a seeded choice.
+    """
+    R_WO = obj.X_WO.rotation().matrix()
+    normals = [R_WO[:, 0], -R_WO[:, 0], R_WO[:, 1], -R_WO[:, 1]]
+    view = obj.center_W() - X_WCamera.translation()
+    view[2] = 0
+    scores = [-float(np.dot(_unit(n), _unit(view))) for n in normals]
+    order = np.argsort(scores)[::-1]
+    choice = order[0] if generator.random() < 0.7 else order[1]
+    x_H = _unit(np.append(normals[choice][:2], 0.0))
+    z_H = np.array([0.0, 0.0, -1.0])
+    y_H = np.cross(z_H, x_H)
+    R_WH = RotationMatrix(np.column_stack([x_H, y_H, z_H]))
+    # Half-widths of the object along x_H and y_H.
+    half = obj.half_extents
+    along = abs(np.dot(x_H, R_WO[:, 0])) * half[0] + abs(
+        np.dot(x_H, R_WO[:, 1])) * half[1]
+    return R_WH, along
+
+
+def _grasp_posture_and_pose(obj: SceneObject, R_WH: RotationMatrix,
+                            half_along: float, generator):
+    """The hand pose and finger posture that pinch the object."""
+    clearance = 0.012
+    half_height = obj.half_extents[2]
+    # Object centre in the hand frame: below the palm, the far face just
+    # inside the MCP row.
+    x_center = 0.086 - half_along - 0.004 + generator.uniform(-0.003, 0.003)
+    z_center = PALM_SIZE[2] / 2 + clearance + half_height
+    p_HO = np.array([x_center, 0.0, z_center])
+    angles = {}
+    grasp_height = z_center + 0.2 * half_height
+    for name in ("index", "middle"):
+        finger = FINGER_BY_NAME[name]
+        target = [x_center + half_along + finger.radius,
+                  finger.p_HBase[1], grasp_height]
+        angles[name] = solve_finger_angles(finger, target, (0.9, 0.7))
+    for name in ("ring", "little"):
+        angles[name] = (1.1, 1.3, 0.9)
+    thumb = FINGER_BY_NAME["thumb"]
+    base = np.asarray(thumb.p_HBase)
+    thumb_target = np.array([x_center - half_along - thumb.radius, 0.012,
+                             grasp_height])
+    straight = _unit(thumb_target - base + [0.02, 0.0, -0.02])
+    bend = _unit(np.cross(np.cross(straight, [0.0, 0.0, 1.0]), straight))
+    if bend[2] < 0:
+        bend = -bend
+    thumb_plane = (tuple(straight), tuple(-bend))
+    thumb_geometry = dc.replace(thumb, straight_H=thumb_plane[0],
+                                bend_H=thumb_plane[1])
+    angles["thumb"] = solve_finger_angles(thumb_geometry, thumb_target,
+                                          (0.2, 0.3))
+    posture = HandPosture(angles, thumb_plane)
+    X_WO_center = RigidTransform(obj.X_WO.rotation(), obj.center_W())
+    X_WH = RigidTransform(R_WH, X_WO_center.translation()
+                          - R_WH.matrix() @ p_HO)
+    return X_WH, posture
+
+
+def _push_posture_and_pose(obj: SceneObject, direction_W, finger: str):
+    """A hand pointing one finger at the object's face opposite `direction`."""
+    direction = _unit(np.append(np.asarray(direction_W)[:2], 0.0))
+    # The finger points forward and 40 degrees down.
+    x_H = _unit(direction * np.cos(0.7) + np.array([0, 0, -np.sin(0.7)]))
+    y_H = _unit(np.cross([0.0, 0.0, 1.0], direction))
+    z_H = np.cross(x_H, y_H)
+    R_WH = RotationMatrix(np.column_stack([x_H, y_H, z_H]))
+    angles = {name: (1.1, 1.3, 0.9) for name in FINGER_BY_NAME}
+    angles[finger] = (0.05, 0.1, 0.07)
+    if finger != "thumb":
+        angles["thumb"] = (0.6, 0.6, 0.4)
+    posture = HandPosture(angles)
+    half = obj.half_extents
+    R_WO = obj.X_WO.rotation().matrix()
+    extent = abs(np.dot(direction, R_WO[:, 0])) * half[0] + abs(
+        np.dot(direction, R_WO[:, 1])) * half[1]
+    radius = FINGER_BY_NAME[finger].radius
+    p_contact = obj.center_W() - (extent + radius) * direction
+    tip_H = keypoints_W(RigidTransform(R_WH, np.zeros(3)), posture)[
+        fingertip_index(finger)]
+    X_WH = RigidTransform(R_WH, p_contact - tip_H)
+    return X_WH, posture
+
+
+def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
+                 config: TwinVideoConfig, generator: np.random.Generator,
+                 goal_override: RigidTransform | None = None,
+                 contact_finger: str = "index",
+                 draw_artifacts: bool = True) -> RolloutPlan:
+    """The imagined motion of one rollout (pure; no rendering)."""
+    if action.track_object not in objects or not objects[
+            action.track_object].movable:
+        raise ValueError(f"Action.track_object {action.track_object!r} is "
+                         f"not a movable object of the scene (movable: "
+                         f"{sorted(n for n, o in objects.items() if o.movable)})")
+    probabilities = config.probabilities()
+    artifacts = []
+    if draw_artifacts:
+        for name in ARTIFACTS:
+            if generator.random() < probabilities[name]:
+                artifacts.append(name)
+    moved = action.track_object
+    if "wrong_object" in artifacts:
+        others = [name for name, other in objects.items()
+                  if name != moved and other.movable]
+        if others:
+            distances = [np.linalg.norm(objects[o].center_W()
+                                        - objects[moved].center_W())
+                         for o in others]
+            moved = others[int(np.argmin(distances))]
+        else:
+            artifacts.remove("wrong_object")
+    obj = objects[moved]
+    if goal_override is not None:
+        X_WO_goal = goal_override
+    else:
+        X_WO_goal = goal_pose(action, objects, action.track_object)
+        jitter = generator.uniform(-config.goal_jitter, config.goal_jitter,
+                                   2)
+        X_WO_goal = RigidTransform(X_WO_goal.rotation(),
+                                   X_WO_goal.translation()
+                                   + np.append(jitter, 0.0))
+        if moved != action.track_object:
+            # The wrong object goes where the right one should have.
+            X_WO_goal = RigidTransform(
+                X_WO_goal.rotation(), X_WO_goal.translation()
+                + [0, 0, obj.half_extents[2]
+                   - objects[action.track_object].half_extents[2]])
+    if "placement_error" in artifacts:
+        scale = 2.0 if config.severity == "hard" else 1.0
+        offset = generator.uniform(0.012, 0.03 * scale) * _unit(
+            generator.normal(size=2))
+        X_WO_goal = RigidTransform(
+            X_WO_goal.rotation() @ RotationMatrix.MakeZRotation(
+                generator.uniform(-0.15, 0.15)),
+            X_WO_goal.translation() + np.append(offset, 0.0))
+
+    T = config.num_frames
+    # Phase boundaries as fractions of the video, jittered per rollout.
+    reach_end = int(round(T * generator.uniform(0.27, 0.33)))
+    close_end = reach_end + max(2, int(round(T * 0.1)))
+    carry_end = close_end + int(round(T * generator.uniform(0.37, 0.42)))
+    carry_end = min(carry_end, T - 4)
+    release_end = min(carry_end + 3, T - 1)
+
+    pushing = action.verb in ("push", "poke", "nudge", "slide")
+    if pushing:
+        direction = X_WO_goal.translation() - obj.X_WO.translation()
+        direction[2] = 0
+        if np.linalg.norm(direction) < 1e-6:
+            direction = obj.center_W() - X_WCamera.translation()
+        X_WH_contact, posture_contact = _push_posture_and_pose(
+            obj, direction, contact_finger)
+        # A push translates the object on its support; no lift, no turn.
+        X_WO_goal = RigidTransform(obj.X_WO.rotation(),
+                                   np.append(X_WO_goal.translation()[:2],
+                                             obj.X_WO.translation()[2]))
+        posture_open = posture_contact
+        lift = 0.0
+    else:
+        R_WH, half_along = _grasp_frame(obj, generator, X_WCamera)
+        X_WH_contact, posture_contact = _grasp_posture_and_pose(
+            obj, R_WH, half_along, generator)
+        posture_open = HandPosture.open(0.1, posture_contact.thumb_plane)
+        lift = config.lift_height * generator.uniform(0.8, 1.2)
+    if "implausible_motion" in artifacts:
+        lift = -0.6 * config.lift_height  # through the table
+    X_HO = X_WH_contact.inverse() @ obj.X_WO
+    X_WH_goal = X_WO_goal @ X_HO.inverse()
+    # Approach from above and behind the grasp, outside the object.
+    back = -X_WH_contact.rotation().matrix()[:, 0]
+    X_WH_start = RigidTransform(
+        X_WH_contact.rotation(),
+        X_WH_contact.translation() + 0.18 * back + [0, 0, 0.22])
+    X_WH_pre = RigidTransform(X_WH_contact.rotation(),
+                              X_WH_contact.translation() + [0, 0, 0.05])
+    X_WH_end = RigidTransform(X_WH_goal.rotation(),
+                              X_WH_goal.translation() + 0.12 * back
+                              + [0, 0, 0.16])
+
+    X_WO, X_WH, postures, rendered = [], [], [], []
+    for k in range(T):
+        if k == 0:
+            X_WO.append(obj.X_WO)
+            X_WH.append(None)
+            postures.append(posture_open)
+            rendered.append(False)
+            continue
+        if k <= reach_end:
+            s = _min_jerk((k - 1) / max(reach_end - 1, 1))
+            if s < 0.75:
+                hand = _interpolate(X_WH_start, X_WH_pre, s / 0.75)
+            else:
+                hand = _interpolate(X_WH_pre, X_WH_contact,
+                                    (s - 0.75) / 0.25)
+            posture = posture_open
+            object_pose = obj.X_WO
+        elif k <= close_end:
+            s = (k - reach_end) / (close_end - reach_end)
+            hand = X_WH_contact
+            posture = posture_open.interpolate(posture_contact, s)
+            object_pose = obj.X_WO
+        elif k <= carry_end:
+            s = _min_jerk((k - close_end) / (carry_end - close_end))
+            object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
+            if "implausible_motion" in artifacts:
+                spin = RotationMatrix.MakeZRotation(
+                    2.2 * np.sin(np.pi * s))
+                object_pose = RigidTransform(
+                    spin @ object_pose.rotation(), object_pose.translation())
+            hand = object_pose @ X_HO.inverse()
+            posture = posture_contact
+        elif k <= release_end:
+            s = (k - carry_end) / max(release_end - carry_end, 1)
+            object_pose = X_WO_goal
+            hand = X_WH_goal
+            posture = posture_contact.interpolate(posture_open, s)
+        else:
+            s = _min_jerk((k - release_end) / max(T - 1 - release_end, 1))
+            object_pose = X_WO_goal
+            hand = _interpolate(X_WH_goal, X_WH_end, s)
+            posture = posture_open
+        X_WO.append(object_pose)
+        X_WH.append(hand)
+        postures.append(posture)
+        rendered.append(True)
+
+    if "telekinesis" in artifacts:
+        # The hand mimes the motion 12 cm above and behind: the object moves
+        # with no contact.
+        offset = 0.12 * back + [0, 0, 0.1]
+        X_WH = [None if X is None else RigidTransform(
+            X.rotation(), X.translation() + offset) for X in X_WH]
+    if "hand_out_of_view" in artifacts:
+        # The generator loses the hand around contact (drawn out of frame).
+        for k in range(max(1, reach_end - 3), min(T, close_end + 4)):
+            rendered[k] = False
+    frame_times = np.arange(T) / config.fps
+    if "temporal_jitter" in artifacts:
+        # Frames repeat and skip, and the object shakes a few millimetres.
+        order = np.clip(np.round(np.arange(T) + generator.normal(
+            0, 1.2, T)).astype(int), 0, T - 1)
+        order = np.maximum.accumulate(order)
+        order[0] = 0
+        X_WO = [RigidTransform(X_WO[i].rotation(), X_WO[i].translation()
+                               + (generator.normal(0, 0.004, 3)
+                                  if i > close_end else 0.0))
+                for i in order]
+        X_WH = [X_WH[i] for i in order]
+        postures = [postures[i] for i in order]
+        rendered = [rendered[i] for i in order]
+        frame_times = frame_times[order]
+    warp = None
+    if "geometric_warp" in artifacts:
+        warp = np.zeros((T, 2, 3))
+        amplitude = generator.uniform(0.02, 0.05)
+        angle = generator.uniform(-0.05, 0.05)
+        for k in range(T):
+            s = k / (T - 1)
+            scale = 1.0 + amplitude * s
+            c, d = np.cos(angle * s) * scale, np.sin(angle * s) * scale
+            warp[k] = [[c, -d, 0.0], [d, c, 0.0]]
+    return RolloutPlan(moved_object=moved, X_WO=X_WO, X_WH=X_WH,
+                       postures=postures, hand_rendered=rendered,
+                       contact_finger=contact_finger if pushing else "index",
+                       artifacts=artifacts, frame_times=frame_times,
+                       warp=warp, goal_X_WO=X_WO_goal)
+
+
+# ----- rendering ----------------------------------------------------------
+
+
+class TwinScene:
+    """The twin plant, scene graph and a camera, posed and rendered."""
+
+    def __init__(self, directives, intrinsics: CameraIntrinsics,
+                 X_WC: RigidTransform, renderer_name: str = "twin_renderer"):
+        builder = DiagramBuilder()
+        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+        parser = configure_parser(Parser(plant))
+        ProcessModelDirectives(ModelDirectives(directives=directives), plant,
+                               parser)
+        self.hand = add_hand_to_plant(plant)
+        plant.Finalize()
+        scene_graph.AddRenderer(renderer_name,
+                                MakeRenderEngineVtk(RenderEngineVtkParams()))
+        info = CameraInfo(intrinsics.width, intrinsics.height, intrinsics.fx,
+                          intrinsics.fy, intrinsics.cx, intrinsics.cy)
+        core = RenderCameraCore(renderer_name, info, ClippingRange(0.02, 10.0),
+                                RigidTransform())
+        self.sensor = builder.AddSystem(RgbdSensor(
+            parent_id=scene_graph.world_frame_id(), X_PB=X_WC,
+            color_camera=ColorRenderCamera(core, False),
+            depth_camera=DepthRenderCamera(core, DepthRange(0.02, 9.5))))
+        builder.Connect(scene_graph.get_query_output_port(),
+                        self.sensor.query_object_input_port())
+        self.diagram = builder.Build()
+        self.plant, self.scene_graph = plant, scene_graph
+        self.context = self.diagram.CreateDefaultContext()
+        self.plant_context = plant.GetMyMutableContextFromRoot(self.context)
+        self.sensor_context = self.sensor.GetMyContextFromRoot(self.context)
+        self.intrinsics, self.X_WC = intrinsics, X_WC
+        self._far_away = RigidTransform([0.0, 0.0, -50.0])
+        inspector = scene_graph.model_inspector()
+        self.objects_geometry = {}
+        for index in range(plant.num_model_instances()):
+            instance = ModelInstanceIndex(index)
+            name = plant.GetModelInstanceName(instance)
+            bodies = plant.GetBodyIndices(instance)
+            # Single-body models with collision geometry are the objects
+            # (blocks, bins, the table): free ones can be moved, welded
+            # ones are targets only.
+            if (len(bodies) == 1 and name != HAND_MODEL_NAME
+                    and plant.GetCollisionGeometriesForBody(
+                        plant.get_body(bodies[0]))):
+                body = plant.get_body(bodies[0])
+                self.objects_geometry[name] = (body, *body_bounding_box(
+                    plant, inspector, body))
+        # Labels: Drake's MultibodyPlant labels each body by its index.
+        self.label_names = {}
+        for index in range(plant.num_bodies()):
+            body = plant.get_body(BodyIndex(index))
+            self.label_names[int(index)] = plant.GetModelInstanceName(
+                body.model_instance())
+        self.hand_labels = [int(index) for index in plant.GetBodyIndices(
+            self.hand.model_instance)]
+
+    def pose_snapshot(self, snapshot: SceneSnapshot):
+        plant = self.plant
+        for name, q in snapshot.positions_by_model.items():
+            if plant.HasModelInstanceNamed(name):
+                instance = plant.GetModelInstanceByName(name)
+                if plant.num_positions(instance) == len(q):
+                    plant.SetPositions(self.plant_context, instance, q)
+
+    def objects(self) -> dict:
+        result = {}
+        for name, (body, lower, upper) in self.objects_geometry.items():
+            result[name] = SceneObject(name, self.plant.EvalBodyPoseInWorld(
+                self.plant_context, body), lower, upper,
+                body.is_floating_base_body())
+        return result
+
+    def set_object_pose(self, name: str, X_WO: RigidTransform):
+        body = self.objects_geometry[name][0]
+        if not body.is_floating_base_body():
+            raise ValueError(f"the twin cannot move {name!r}: it is welded "
+                             f"in the scene")
+        self.plant.SetFreeBodyPose(self.plant_context, body, X_WO)
+
+    def set_hand(self, X_WH: RigidTransform | None, posture: HandPosture):
+        if X_WH is None:
+            for body in [self.hand.palm, self.hand.forearm,
+                         *self.hand.phalanges.values()]:
+                self.plant.SetFreeBodyPose(self.plant_context, body,
+                                           self._far_away)
+            return
+        for body, X_WB in hand_body_poses(self.hand, X_WH, posture).items():
+            self.plant.SetFreeBodyPose(self.plant_context, body, X_WB)
+
+    def render(self, with_hidden: bool):
+        rgb = self.sensor.color_image_output_port().Eval(
+            self.sensor_context).data[:, :, :3].copy()
+        if not with_hidden:
+            return rgb, None, None
+        depth = self.sensor.depth_image_32F_output_port().Eval(
+            self.sensor_context).data[:, :, 0].copy()
+        depth[~np.isfinite(depth)] = np.nan
+        labels = self.sensor.label_image_output_port().Eval(
+            self.sensor_context).data[:, :, 0].astype(np.int32)
+        return rgb, depth, labels
+
+
+def _scene_key(intrinsics: CameraIntrinsics, X_WC: RigidTransform):
+    return (intrinsics, tuple(np.round(X_WC.GetAsMatrix34().ravel(), 9)))
+
+
+class TwinVideoGenerator:
+    """The embedded VideoGenerator (see the module docstring).
+
+    `snapshot_source` is a callable returning the current SceneSnapshot
+    (e.g. a PlantSnapshotSource); `directives` are the scenario's model
+    directives, so the twin holds the same models as the scene.
+    """
+
+    def __init__(self, directives, snapshot_source,
+                 config: TwinVideoConfig = TwinVideoConfig()):
+        config.probabilities()  # validates the severity now
+        self._directives = list(directives)
+        self._snapshot_source = snapshot_source
+        self._config = config
+        self._scenes = {}
+        # Final object poses of the videos this model made, by a hash of
+        # their last frame: first-last-frame requests aim at them.
+        self._memory = collections.OrderedDict()
+
+    @property
+    def config(self) -> TwinVideoConfig:
+        return self._config
+
+    def _scene(self, intrinsics, X_WC) -> TwinScene:
+        key = _scene_key(intrinsics, X_WC)
+        if key not in self._scenes:
+            self._scenes[key] = TwinScene(self._directives, intrinsics, X_WC)
+        return self._scenes[key]
+
+    def generate(self, first_frame, action: Action, *, prompt: str = "",
+                 num_rollouts: int = 1, seed: int = 0,
+                 last_frame: np.ndarray | None = None,
+                 contact_finger: str = "index",
+                 contact_pixel=None) -> list:
+        if not isinstance(first_frame, Observation):
+            raise TypeError("TwinVideoGenerator.generate needs an Observation "
+                            "(the twin renders from the observation's "
+                            "camera pose and intrinsics)")
+        if num_rollouts < 1:
+            raise ValueError(f"num_rollouts must be at least 1, got "
+                             f"{num_rollouts}")
+        config = self._config
+        intrinsics = first_frame.intrinsics.scaled_to(config.width,
+                                                      config.height)
+        scene = self._scene(intrinsics, first_frame.X_WC)
+        snapshot = self._snapshot_source()
+        goal_override = None
+        if last_frame is not None:
+            goal_override = self._goal_from_last_frame(scene, snapshot,
+                                                       action, last_frame)
+        videos = []
+        for rollout in range(num_rollouts):
+            rollout_seed = int(np.random.default_rng(
+                [seed, rollout]).integers(1 << 31))
+            start = time.perf_counter()
+            video = self._render_rollout(
+                scene, snapshot, action, prompt or action.text, rollout_seed,
+                goal_override, contact_finger, first_frame, last_frame)
+            video.metadata["seconds"] = time.perf_counter() - start
+            videos.append(video)
+        return videos
+
+    def render_object_path(self, first_frame: Observation, object_name: str,
+                           X_WO_path, *, seed: int = 0,
+                           with_hand: bool = False) -> GeneratedVideo:
+        """Scripted mode: renders a given object path exactly.
+
+        The object follows `X_WO_path` (one pose per frame); no artifacts,
+        no hand unless asked. Ground truth for the grounding benchmark.
+        """
+        config = self._config
+        intrinsics = first_frame.intrinsics.scaled_to(config.width,
+                                                      config.height)
+        scene = self._scene(intrinsics, first_frame.X_WC)
+        scene.pose_snapshot(self._snapshot_source())
+        if object_name not in scene.objects_geometry:
+            raise ValueError(f"render_object_path: {object_name!r} is not a "
+                             f"free object of the scene (known: "
+                             f"{sorted(scene.objects_geometry)})")
+        T = len(X_WO_path)
+        plan = RolloutPlan(
+            moved_object=object_name, X_WO=list(X_WO_path),
+            X_WH=[None] * T, postures=[HandPosture.open()] * T,
+            hand_rendered=[False] * T, contact_finger="index", artifacts=[],
+            frame_times=np.arange(T) / config.fps)
+        if with_hand:
+            raise NotImplementedError("scripted mode with a hand")
+        return self._render_plan(scene, plan, f"scripted {object_name}",
+                                 seed, first_frame, None,
+                                 Action(text=f"move {object_name}",
+                                        track_object=object_name))
+
+    def _goal_from_last_frame(self, scene, snapshot, action, last_frame):
+        key = hashlib.sha1(np.ascontiguousarray(last_frame)).hexdigest()
+        remembered = self._memory.get(key)
+        if remembered is not None and action.track_object in remembered:
+            return remembered[action.track_object]
+        # An image this model did not make: find the object's pixels by its
+        # colour in the target and in the current frame, and move it by the
+        # pixel offset on its support plane.
+        raise ValueError(
+            "TwinVideoGenerator: the last frame is not one of this model's "
+            "own final frames, so the target pose cannot be recovered (the "
+            "twin aims first-last-frame videos at frames it rendered)")
+
+    def _render_rollout(self, scene, snapshot, action, prompt, seed,
+                        goal_override, contact_finger, first_frame,
+                        last_frame):
+        scene.pose_snapshot(snapshot)
+        generator = np.random.default_rng(seed)
+        plan = plan_rollout(action, scene.objects(), first_frame.X_WC,
+                            self._config, generator,
+                            goal_override=goal_override,
+                            contact_finger=contact_finger)
+        video = self._render_plan(scene, plan, prompt, seed, first_frame,
+                                  last_frame, action)
+        return video
+
+    def _render_plan(self, scene: TwinScene, plan: RolloutPlan, prompt,
+                     seed, first_frame, last_frame, action):
+        config = self._config
+        T = len(plan.X_WO)
+        width, height = scene.intrinsics.width, scene.intrinsics.height
+        frames = np.zeros((T, height, width, 3), dtype=np.uint8)
+        with_hidden = config.render_hidden
+        depth = np.zeros((T, height, width), dtype=np.float32)
+        labels = np.zeros((T, height, width), dtype=np.int32)
+        keypoints_C = np.zeros((T, 21, 3))
+        keypoints_px = np.zeros((T, 21, 2))
+        visible = np.zeros((T, 21), dtype=bool)
+        X_CW = scene.X_WC.inverse()
+        K = scene.intrinsics.matrix()
+        original = scene.objects()[plan.moved_object].X_WO
+        for k in range(T):
+            scene.set_object_pose(plan.moved_object, plan.X_WO[k])
+            scene.set_hand(plan.X_WH[k] if plan.hand_rendered[k] else None,
+                           plan.postures[k])
+            rgb, frame_depth, frame_labels = scene.render(with_hidden)
+            frames[k] = rgb
+            if plan.X_WH[k] is not None:
+                p_W = keypoints_W(plan.X_WH[k], plan.postures[k])
+                p_C = (X_CW.rotation().matrix() @ p_W.T).T + (
+                    X_CW.translation())
+                keypoints_C[k] = p_C
+                uv = (K @ p_C.T).T
+                keypoints_px[k] = uv[:, :2] / uv[:, 2:3]
+            if with_hidden:
+                depth[k] = frame_depth
+                labels[k] = frame_labels
+                if plan.hand_rendered[k] and plan.X_WH[k] is not None:
+                    visible[k] = self._keypoint_visibility(
+                        keypoints_C[k], keypoints_px[k], frame_depth)
+        # Put the moved object back where the scene has it.
+        scene.set_object_pose(plan.moved_object, original)
+        hand_mask = np.isin(labels, scene.hand_labels) if with_hidden else (
+            np.zeros((T, height, width), dtype=bool))
+        if plan.warp is not None:
+            frames, depth, labels, hand_mask, keypoints_px = _apply_warp(
+                plan.warp, frames, depth, labels, hand_mask, keypoints_px)
+        hidden_channels = {}
+        if with_hidden:
+            hidden_channels = {
+                hidden.DEPTH: depth, hidden.LABELS: labels,
+                hidden.LABEL_NAMES: dict(scene.label_names),
+                hidden.HAND_KEYPOINTS_C: keypoints_C,
+                hidden.HAND_KEYPOINTS_PX: keypoints_px,
+                hidden.HAND_MASK: hand_mask, hidden.HAND_VISIBLE: visible,
+                hidden.INTRINSICS: scene.intrinsics,
+                hidden.X_WC: scene.X_WC}
+        conditioning = (first_frame.rgb,) + (
+            (last_frame,) if last_frame is not None else ())
+        video = GeneratedVideo(
+            frames=frames, fps=config.fps, prompt=prompt, seed=seed,
+            backend="twin", conditioning_frames=conditioning,
+            hidden=hidden_channels,
+            metadata={"artifacts": list(plan.artifacts),
+                      "moved_object": plan.moved_object,
+                      "track_object": action.track_object,
+                      "contact_finger": plan.contact_finger})
+        self._remember(frames[-1], plan)
+        return video
+
+    def _keypoint_visibility(self, p_C, px, depth_image):
+        height, width = depth_image.shape
+        u, v = np.round(px[:, 0]).astype(int), np.round(px[:, 1]).astype(int)
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (
+            p_C[:, 2] > 0)
+        result = np.zeros(21, dtype=bool)
+        for i in np.flatnonzero(inside):
+            rendered = depth_image[v[i], u[i]]
+            # A keypoint is inside its finger: visible when the surface seen
+            # there is no more than ~2 cm in front of it.
+            result[i] = (not np.isfinite(rendered)) or (
+                rendered > p_C[i, 2] - 0.02)
+        return result
+
+    def _remember(self, last_frame, plan: RolloutPlan):
+        key = hashlib.sha1(np.ascontiguousarray(last_frame)).hexdigest()
+        self._memory[key] = {plan.moved_object: plan.X_WO[-1]}
+        while len(self._memory) > self._config.memory_size:
+            self._memory.popitem(last=False)
+
+
+def _apply_warp(warps, frames, depth, labels, hand_mask, keypoints_px):
+    """Applies per-frame affine warps about the image centre."""
+    T, height, width = frames.shape[:3]
+    center = np.array([width / 2, height / 2])
+    frames, depth, labels = frames.copy(), depth.copy(), labels.copy()
+    hand_mask, keypoints_px = hand_mask.copy(), keypoints_px.copy()
+    for k in range(T):
+        A = warps[k].copy()
+        A[:, 2] = center - A[:, :2] @ center
+        size = (width, height)
+        frames[k] = cv2.warpAffine(frames[k], A, size,
+                                   borderMode=cv2.BORDER_REPLICATE)
+        depth[k] = cv2.warpAffine(depth[k], A, size, flags=cv2.INTER_NEAREST,
+                                  borderValue=np.nan)
+        labels[k] = cv2.warpAffine(labels[k].astype(np.float32), A, size,
+                                   flags=cv2.INTER_NEAREST,
+                                   borderValue=-1).astype(np.int32)
+        hand_mask[k] = cv2.warpAffine(hand_mask[k].astype(np.uint8), A, size,
+                                      flags=cv2.INTER_NEAREST) > 0
+        keypoints_px[k] = keypoints_px[k] @ A[:, :2].T + A[:, 2]
+    return frames, depth, labels, hand_mask, keypoints_px
+
+
+def observation_from_station(station, context, camera_name: str,
+                             intrinsics: CameraIntrinsics) -> Observation:
+    """An Observation from a station's camera ports (no ground truth)."""
+    from novaplan_drake.sensors import depth_from_image, rgb_from_image
+    rgb = rgb_from_image(station.GetOutputPort(
+        f"{camera_name}.rgb_image").Eval(context))
+    depth = depth_from_image(station.GetOutputPort(
+        f"{camera_name}.depth_image").Eval(context))
+    X_WC = station.GetOutputPort(f"{camera_name}.body_pose_in_world").Eval(
+        context)
+    return Observation(rgb=rgb, depth=depth, intrinsics=intrinsics, X_WC=X_WC,
+                       time=context.get_time(), camera_name=camera_name)
