@@ -204,3 +204,85 @@ def hand_body_poses(bodies: HandBodies, X_WH: RigidTransform,
 
 
 assert len(HAND_KEYPOINT_NAMES) == 21
+
+
+def _box_signed_distance(p_B, half_extents):
+    """Signed distance of points (N x 3, box frame) to a centred box."""
+    q = np.abs(p_B) - half_extents
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(np.max(q, axis=1), 0.0)
+    return outside + inside
+
+
+def hand_box_penetration(X_WH: RigidTransform, posture: HandPosture,
+                         X_WBox: RigidTransform, half_extents,
+                         samples_per_segment: int = 12) -> float:
+    """How deep (m) the hand's fingers and palm reach into a box; 0 if not.
+
+    Fingers are capsules along their keypoint segments; the palm is its box,
+    sampled on a grid. Used to check that imagined grasps touch, not cut.
+    """
+    half_extents = np.asarray(half_extents, dtype=float)
+    X_BW = X_WBox.inverse()
+    points_W = keypoints_W(X_WH, posture)
+    depth = 0.0
+    s = np.linspace(0.0, 1.0, samples_per_segment)[:, None]
+    for finger_index, name in enumerate(HAND_FINGERS):
+        radius = FINGER_BY_NAME[name].radius
+        base = 1 + 4 * finger_index
+        for i in range(3):
+            a, b = points_W[base + i], points_W[base + i + 1]
+            p_W = a + s * (b - a)
+            p_B = (X_BW.rotation().matrix() @ p_W.T).T + X_BW.translation()
+            distance = _box_signed_distance(p_B, half_extents)
+            depth = max(depth, float(np.max(radius - distance)))
+    grid = np.stack(np.meshgrid(np.linspace(0, PALM_SIZE[0], 10),
+                                np.linspace(-PALM_SIZE[1] / 2,
+                                            PALM_SIZE[1] / 2, 8),
+                                [-PALM_SIZE[2] / 2, PALM_SIZE[2] / 2],
+                                indexing="ij"), axis=-1).reshape(-1, 3)
+    p_W = (X_WH.rotation().matrix() @ grid.T).T + X_WH.translation()
+    p_B = (X_BW.rotation().matrix() @ p_W.T).T + X_BW.translation()
+    depth = max(depth, float(np.max(-_box_signed_distance(p_B,
+                                                          half_extents))))
+    return max(depth, 0.0)
+
+
+def aim_finger(finger: FingerGeometry, p_H_target, bend_toward_H):
+    """A flexion plane and angles that put the fingertip exactly on a point.
+
+    The curl is chosen so the tip lies at the target's distance from the
+    finger base, then the plane is turned about the base so the tip lands
+    on the target, bending toward `bend_toward_H`. Returns
+    (plane (straight_H, bend_H), angles). Raises ValueError when the target
+    is out of the finger's reach.
+    """
+    base = np.asarray(finger.p_HBase, dtype=float)
+    offset = np.asarray(p_H_target, dtype=float) - base
+    distance = np.linalg.norm(offset)
+
+    def local_tip(curl):
+        flat = dc.replace(finger, p_HBase=(0.0, 0.0, 0.0),
+                          straight_H=(1.0, 0.0, 0.0), bend_H=(0.0, 1.0, 0.0))
+        return finger_points_H(flat, (0.3 * curl, curl, 0.7 * curl))[-1]
+
+    curls = np.linspace(0.0, 1.7, 171)
+    reach = np.array([np.linalg.norm(local_tip(c)) for c in curls])
+    if not reach.min() - 1e-9 <= distance <= reach.max() + 1e-9:
+        raise ValueError(f"{finger.name} cannot reach a point "
+                         f"{distance * 1000:.1f} mm from its base "
+                         f"(reach {reach.min() * 1000:.1f}-"
+                         f"{reach.max() * 1000:.1f} mm)")
+    # Reach decreases as the finger curls.
+    curl = float(np.interp(distance, reach[::-1], curls[::-1]))
+    tip = local_tip(curl)
+    phi = np.arctan2(tip[1], tip[0])
+    u = offset / distance
+    normal = np.cross(u, np.asarray(bend_toward_H, dtype=float))
+    if np.linalg.norm(normal) < 1e-9:
+        normal = np.cross(u, [0.0, 0.0, 1.0])
+    normal = normal / np.linalg.norm(normal)
+    v = np.cross(normal, u)
+    straight = np.cos(phi) * u - np.sin(phi) * v
+    bend = np.sin(phi) * u + np.cos(phi) * v
+    return (tuple(straight), tuple(bend)), (0.3 * curl, curl, 0.7 * curl)

@@ -423,7 +423,8 @@ class EmbeddedPointTracker3D:
     - the depth grid's intrinsics are `depth.intrinsics`, else those of the
       conditioning observation scaled to the depth grid.
     metadata holds the calibration ("depth_calibration", None for metric
-    input), the query frame and the prompt. Track3DResult.to_object_flow()
+    input), the query pixels ("query_points_px"), the query frame and the
+    prompt. Track3DResult.to_object_flow()
     gives the grounding's ObjectFlow.
     """
 
@@ -484,6 +485,7 @@ class EmbeddedPointTracker3D:
                                    (width, height))
         metadata["depth_calibration"] = calibration
         metadata["num_query_points"] = int(queries.shape[0])
+        metadata["query_points_px"] = queries
         return Track3DResult(points_C=result.points_C,
                              visibility=result.visibility,
                              query_frame_indices=result.query_frame_indices,

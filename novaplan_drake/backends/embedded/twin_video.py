@@ -59,6 +59,7 @@ from novaplan_drake.backends.embedded.hand_model import (
     PALM_SIZE,
     HandPosture,
     add_hand_to_plant,
+    aim_finger,
     hand_body_poses,
     keypoints_W,
     solve_finger_angles,
@@ -367,26 +368,21 @@ def _grasp_posture_and_pose(obj: SceneObject, R_WH: RotationMatrix,
     p_HO = np.array([x_center, 0.0, z_center])
     angles = {}
     grasp_height = z_center + 0.2 * half_height
-    for name in ("index", "middle"):
+    # Index and middle on the far face at mid height; ring and little
+    # higher on it, clear of the top edge.
+    for name, height in (("index", grasp_height), ("middle", grasp_height),
+                         ("ring", z_center - 0.3 * half_height),
+                         ("little", z_center - 0.6 * half_height)):
         finger = FINGER_BY_NAME[name]
-        target = [x_center + half_along + finger.radius,
-                  finger.p_HBase[1], grasp_height]
+        target = [x_center + half_along + finger.radius + 0.001,
+                  finger.p_HBase[1], height]
         angles[name] = solve_finger_angles(finger, target, (0.9, 0.7))
-    for name in ("ring", "little"):
-        angles[name] = (1.1, 1.3, 0.9)
+    # The thumb on the near face, curling toward the object.
     thumb = FINGER_BY_NAME["thumb"]
-    base = np.asarray(thumb.p_HBase)
-    thumb_target = np.array([x_center - half_along - thumb.radius, 0.012,
-                             grasp_height])
-    straight = _unit(thumb_target - base + [0.02, 0.0, -0.02])
-    bend = _unit(np.cross(np.cross(straight, [0.0, 0.0, 1.0]), straight))
-    if bend[2] < 0:
-        bend = -bend
-    thumb_plane = (tuple(straight), tuple(-bend))
-    thumb_geometry = dc.replace(thumb, straight_H=thumb_plane[0],
-                                bend_H=thumb_plane[1])
-    angles["thumb"] = solve_finger_angles(thumb_geometry, thumb_target,
-                                          (0.2, 0.3))
+    thumb_target = np.array([x_center - half_along - thumb.radius - 0.001,
+                             0.012, grasp_height])
+    thumb_plane, angles["thumb"] = aim_finger(
+        thumb, thumb_target, bend_toward_H=[1.0, -0.3, 0.0])
     posture = HandPosture(angles, thumb_plane)
     X_WO_center = RigidTransform(obj.X_WO.rotation(), obj.center_W())
     X_WH = RigidTransform(R_WH, X_WO_center.translation()
