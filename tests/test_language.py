@@ -26,7 +26,7 @@ class TestLanguage(unittest.TestCase):
     def test_ambiguous_and_unknown_phrases_are_named(self):
         """'yellow' alone is ambiguous; 'pink block' is unknown."""
         with self.assertRaisesRegex(ActionParseError, "ambiguous"):
-            resolve_object_name("the yellow one", OBJECTS)
+            resolve_object_name("the yellow", OBJECTS)
         with self.assertRaisesRegex(ActionParseError, "pink block"):
             resolve_object_name("the pink block", OBJECTS)
 
