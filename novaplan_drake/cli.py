@@ -55,6 +55,13 @@ def _bench_station(args) -> int:
     return 0
 
 
+def _bench_video(args) -> int:
+    from novaplan_drake.bench.video import run_video_benchmark
+    _print_result(run_video_benchmark(rollouts=args.rollouts,
+                                      workers=args.workers), args.json)
+    return 0
+
+
 def _station_run(args) -> int:
     from novaplan_drake.station_runner import run_station
     result = run_station(scenario_file=args.scenario_file,
@@ -122,6 +129,14 @@ def make_parser() -> argparse.ArgumentParser:
     station.add_argument("--seed", type=int, default=0)
     station.add_argument("--json", action="store_true")
     station.set_defaults(handler=_bench_station)
+
+    video = benches.add_parser(
+        "video", help="seconds per twin rollout (640x360, 1280x720) and "
+                      "rollouts per second with several worker processes")
+    video.add_argument("--rollouts", type=int, default=4)
+    video.add_argument("--workers", type=int, default=2)
+    video.add_argument("--json", action="store_true")
+    video.set_defaults(handler=_bench_video)
 
     station_command = commands.add_parser(
         "station", help="build and run the station alone")

@@ -77,6 +77,18 @@ def gripper_corners_W(grasp, X_WO=RigidTransform()):
     return X_WG.multiply(corners.T).T
 
 
+def symmetric_rotation_angle(first, second):
+    """The angle between two grasps' rotations, up to the half turn about
+    the approach axis that maps a parallel gripper onto itself."""
+    relative = (first.X_OG.rotation().inverse()
+                @ second.X_OG.rotation()).matrix()
+    angles = []
+    for candidate in (relative, relative @ np.diag([-1.0, -1.0, 1.0])):
+        cosine = np.clip((np.trace(candidate) - 1.0) / 2.0, -1.0, 1.0)
+        angles.append(np.arccos(cosine))
+    return min(angles)
+
+
 class AntipodalGraspProposerTest(unittest.TestCase):
 
     @classmethod
@@ -109,7 +121,7 @@ class AntipodalGraspProposerTest(unittest.TestCase):
 
     def test_grasps_are_sorted_distinct_frames(self):
         """Scores are in [0, 1] and non-increasing, frames are
-        right-handed with x = y cross z, and no two grasps are the same."""
+        right-handed with x = y cross z, and no two are near-duplicates."""
         grasps = self.block_grasps
         scores = [g.score for g in grasps]
         self.assertEqual(scores, sorted(scores, reverse=True))
@@ -118,15 +130,17 @@ class AntipodalGraspProposerTest(unittest.TestCase):
             R = grasp.X_OG.rotation().matrix()
             np.testing.assert_allclose(np.cross(R[:, 1], R[:, 2]), R[:, 0],
                                        atol=1e-9)
+        # Non-maximum suppression: grasps within 1 cm of each other differ
+        # by at least 20 deg, even allowing the gripper's half-turn
+        # symmetry about its approach axis.
         for i, first in enumerate(grasps):
             for second in grasps[i + 1:]:
-                same_place = np.linalg.norm(
-                    first.X_OG.translation()
-                    - second.X_OG.translation()) < 1e-6
-                same_axes = np.allclose(np.abs(
-                    first.X_OG.rotation().matrix()), np.abs(
-                    second.X_OG.rotation().matrix()), atol=1e-6)
-                self.assertFalse(same_place and same_axes)
+                distance = np.linalg.norm(first.X_OG.translation()
+                                          - second.X_OG.translation())
+                if distance < 0.01:
+                    self.assertGreaterEqual(
+                        symmetric_rotation_angle(first, second),
+                        np.radians(20.0) - 1e-9)
 
     def test_table_collisions_are_rejected(self):
         """With the table cloud no grasp's fingers, palm or approach path
@@ -151,6 +165,34 @@ class AntipodalGraspProposerTest(unittest.TestCase):
         self.assertLess(abs(R_OG[2, 1]), 0.05)
         self.assertLess(np.linalg.norm(best.X_OG.translation()[:2]), 0.003)
         self.assertGreater(R_OG[:, 2] @ DOWN, 0.99)
+
+    def test_single_view_cloud_of_a_turned_cube(self):
+        """A cube seen by one camera (no antipodal pair: the far faces are
+        missing) is grasped top-down along a face normal, its width taken
+        from the visible top face."""
+        X_WO = RigidTransform(RollPitchYaw(0.0, 0.0, 0.6), [0.0, 0.0, 0.0])
+        points_W = X_WO.multiply(self.block.T).T
+        normals_O = np.zeros_like(self.block)
+        for axis in range(3):
+            centre = BLOCK / 2 if axis == 2 else 0.0
+            offset = self.block[:, axis] - centre
+            on_face = np.abs(np.abs(offset) - BLOCK / 2) < 1e-9
+            normals_O[on_face, axis] = np.sign(offset[on_face])
+        normals_W = normals_O @ X_WO.rotation().matrix().T
+        p_WCamera = np.array([0.0, -0.45, 0.47])
+        seen = np.einsum("ni,ni->n", normals_W, p_WCamera - points_W) > 1e-9
+        grasps = AntipodalGraspProposer().propose_grasps(
+            points_W[seen], self.table, max_grasps=3)
+        self.assertTrue(grasps)
+        best = grasps[0]
+        self.assertTrue(best.metadata["single_view"])
+        self.assertAlmostEqual(best.opening, BLOCK, delta=0.002)
+        R_WG = best.X_OG.rotation().matrix()
+        self.assertGreater(R_WG[:, 2] @ DOWN, 0.99)
+        face_normals = X_WO.rotation().matrix()[:, :2]
+        self.assertGreater(np.max(np.abs(face_normals.T @ R_WG[:, 1])),
+                           0.99)
+        self.assertGreaterEqual(gripper_corners_W(best)[:, 2].min(), -1e-6)
 
     def test_box_wider_than_the_stroke_has_no_grasp(self):
         """A 0.12 m box (wider than the 85 mm stroke on every side) gives

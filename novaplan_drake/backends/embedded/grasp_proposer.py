@@ -20,7 +20,13 @@ The algorithm:
 2. Antipodal pairs: for randomly sampled points p1, the partner p2 is the
    point whose connecting line lies inside both friction cones (half-angle
    atan(mu), 26.6 deg for mu = 0.5) and is best aligned with both normals,
-   at a distance the stroke allows.
+   at a distance the stroke allows. A cloud seen by one camera lacks the
+   far side, so a sampled point without a partner may still be a
+   SINGLE-VIEW contact: the closing axis is -n1, and the far contact is
+   taken at the object's extent along it between the fingers, from the
+   pads' level back to the palm (a block seen from the front and above
+   shows its depth on its top face). These get no antipodality credit and
+   only the near pad's coverage, so grasps across two seen surfaces win.
 3. Approaches: for each pair, `num_approach_samples` directions evenly
    around the closing axis, plus the one closest to the preferred approach
    (world -z by default: top-down).
@@ -127,6 +133,12 @@ class AntipodalGraspConfig:
     contact_tolerance_m: float = 0.003
     # Colliding points tolerated (for noisy clouds).
     max_colliding_points: int = 0
+    # Single-view contacts: a sampled point with no antipodal partner (the
+    # far side of an object seen by one camera is missing) may still be
+    # grasped across -n1, taking the far contact at the object's extent
+    # between the fingers (see the module notes). At most this many such
+    # points are tried (0 turns them off).
+    max_single_view_samples: int = 150
     # --- scoring (weights are normalised to sum to 1)
     weight_antipodal: float = 0.25
     weight_approach: float = 0.35
@@ -332,19 +344,23 @@ class AntipodalGraspProposer:
         scene_tree = cKDTree(scene) if scene.shape[0] else None
         normals = estimate_normals(objects, config.normal_neighbours)
 
-        pairs = self._antipodal_pairs(objects, normals, generator)
+        pairs, unpaired = self._antipodal_pairs(objects, normals, generator)
+        contacts = []  # (centre, closing axis, worst angle or None)
+        for first, second, worst_angle in pairs:
+            closing = objects[second] - objects[first]
+            contacts.append((0.5 * (objects[first] + objects[second]),
+                             closing / np.linalg.norm(closing), worst_angle))
+        for first in unpaired[:config.max_single_view_samples]:
+            contacts.append((objects[first], -normals[first], None))
         candidates = []
         centroid = objects.mean(axis=0)
         radius = self._gripper_radius()
         approach_F = self.preferred_approach_F()
-        for first, second, worst_angle in pairs:
-            centre = 0.5 * (objects[first] + objects[second])
+        for centre, closing, worst_angle in contacts:
             local_objects = objects[object_tree.query_ball_point(centre,
                                                                  radius)]
             local_scene = (scene[scene_tree.query_ball_point(centre, radius)]
                            if scene_tree is not None else np.zeros((0, 3)))
-            closing = objects[second] - objects[first]
-            closing /= np.linalg.norm(closing)
             candidates.extend(self._evaluate_pair(
                 centre, closing, worst_angle, local_objects, local_scene,
                 centroid, approach_F))
@@ -368,19 +384,22 @@ class AntipodalGraspProposer:
         return float(np.linalg.norm([along, across_y, across_x]))
 
     def _antipodal_pairs(self, points, normals, generator):
-        """(first, second, worst normal angle) index pairs, deduplicated."""
+        """([(first, second, worst normal angle)] index pairs, deduplicated;
+        [sampled points with no antipodal partner])."""
         config = self.config
         cos_cone = math.cos(config.friction_cone_half_angle)
         count = points.shape[0]
         samples = generator.choice(count, min(config.num_pair_samples,
                                               count), replace=False)
         pairs = {}
+        unpaired = []
         for first in samples:
             offsets = points - points[first]
             distances = np.linalg.norm(offsets, axis=1)
             usable = ((distances >= max(config.min_width_m, 1e-9))
                       & (distances <= config.max_width_m))
             if not np.any(usable):
+                unpaired.append(int(first))
                 continue
             directions = offsets[usable] / distances[usable, None]
             # The line from p1 to p2 must run into the object at p1 (against
@@ -391,21 +410,26 @@ class AntipodalGraspProposer:
             worst = np.minimum(cos_first, cos_second)
             best = int(np.argmax(worst))
             if worst[best] < cos_cone:
+                unpaired.append(int(first))
                 continue
             second = int(np.flatnonzero(usable)[best])
             key = (min(first, second), max(first, second))
             angle = math.acos(min(1.0, float(worst[best])))
             if key not in pairs or pairs[key][2] > angle:
                 pairs[key] = (int(first), second, angle)
-        return [pairs[key] for key in sorted(pairs)]
+        return [pairs[key] for key in sorted(pairs)], unpaired
 
     def _evaluate_pair(self, centre, closing, worst_angle, local_objects,
                        local_scene, centroid, approach_F):
-        """The collision-free candidates of one antipodal pair, scored.
+        """The collision-free candidates of one contact pair, scored.
 
-        All approach directions of the pair are evaluated at once: the
-        points are expressed in each candidate frame G (K x N x 3).
+        `centre` is the pair's midpoint, or for a single-view contact
+        (worst_angle None) the observed contact itself, with the closing
+        axis into the object. All approach directions are evaluated at
+        once: the points are expressed in each candidate frame G (K x N x
+        3).
         """
+        single_view = worst_angle is None
         config = self.config
         first_axis, second_axis = _perpendicular_basis(closing)
         angles = (2.0 * np.pi * np.arange(config.num_approach_samples)
@@ -437,6 +461,16 @@ class AntipodalGraspProposer:
                            <= config.max_opening_m / 2.0))
         y = objects_G[..., 1]
         y_low = np.where(in_footprint, y, np.inf).min(axis=1)
+        if single_view:
+            # The far contact is unseen: take the object's extent along
+            # the closing axis between the fingers, from the pads' level
+            # back to the palm (e.g. the top face of a block seen from
+            # the front).
+            in_footprint |= ((np.abs(objects_G[..., 0]) <= half_pad_x)
+                             & (objects_G[..., 2] <= half_pad_z)
+                             & (objects_G[..., 2]
+                                >= -config.palm_behind_tcp_m)
+                             & (y >= 0.0) & (y <= config.max_opening_m))
         y_high = np.where(in_footprint, y, -np.inf).max(axis=1)
         with np.errstate(invalid="ignore"):
             widths = y_high - y_low
@@ -481,13 +515,17 @@ class AntipodalGraspProposer:
                    "coverage": config.weight_coverage,
                    "clearance": config.weight_clearance}
         total_weight = sum(weights.values()) or 1.0
-        antipodal = 1.0 - worst_angle / config.friction_cone_half_angle
+        # A single-view contact's far normal is unknown: no antipodality
+        # credit, and only the observed (near, -y) pad's coverage counts.
+        antipodal = (0.0 if single_view else
+                     1.0 - worst_angle / config.friction_cone_half_angle)
+        sides = (-1.0,) if single_view else (-1.0, 1.0)
         results = []
         for k in range(widths.size):
             footprint = objects_G[k][in_footprint[k]]
             coverage = min(self._pad_coverage(footprint, side * widths[k]
                                               / 2.0)
-                           for side in (-1.0, 1.0))
+                           for side in sides)
             R_FG = rotations[k]
             terms = {
                 "antipodal": float(antipodal),
@@ -508,7 +546,9 @@ class AntipodalGraspProposer:
                 "score": float(score), "width": float(widths[k]),
                 "pregrasp_opening": float(min(openings[k],
                                               config.max_opening_m)),
-                "antipodal_angle_deg": math.degrees(worst_angle),
+                "antipodal_angle_deg": (None if single_view
+                                        else math.degrees(worst_angle)),
+                "single_view": single_view,
                 "scene_clearance_m": float(clearances[k]),
                 "score_terms": terms})
         return results
@@ -562,11 +602,13 @@ class AntipodalGraspProposer:
                          0.0) ** 2)
         return np.minimum(finger, palm).min(axis=1)
 
-    def _pad_coverage(self, footprint: np.ndarray, face_y: float) -> float:
+    def _pad_coverage(self, points_G: np.ndarray, face_y: float) -> float:
         """Share of a pad's grid cells that touch the object at face_y."""
         config = self.config
-        touching = footprint[np.abs(footprint[:, 1] - face_y)
-                             <= config.contact_tolerance_m]
+        touching = points_G[
+            (np.abs(points_G[:, 1] - face_y) <= config.contact_tolerance_m)
+            & (np.abs(points_G[:, 0]) <= config.pad_width_m / 2.0)
+            & (np.abs(points_G[:, 2]) <= config.pad_height_m / 2.0)]
         if touching.shape[0] == 0:
             return 0.0
         u = (touching[:, 0] / config.pad_width_m + 0.5) * _PAD_GRID
