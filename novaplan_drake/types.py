@@ -381,3 +381,41 @@ class MotionStatus(enum.IntEnum):
     RUNNING = 1
     DONE = 2
     FAILED = 3
+
+
+class GroundingMode(str, enum.Enum):
+    """How the grounding stage may turn a video into motion."""
+
+    AUTO = "auto"  # object flow, switching to hand flow by the rule
+    OBJECT_FLOW_ONLY = "object_flow_only"  # NovaFlow
+    NON_PREHENSILE = "non_prehensile"  # hand flow of one finger (recovery)
+
+
+@dc.dataclass(frozen=True)
+class ReferenceVideo(_Immutable):
+    """The rollout the planner chose for execution, with its context.
+
+    `observation` is the real RGB-D frame the video was conditioned on (the
+    grounding calibrates depth against it); `id` tells a new reference from
+    a repeated one on an abstract port (0 means none).
+    """
+
+    id: int
+    video: GeneratedVideo | None
+    action: Action | None
+    observation: Observation | None
+    mode: GroundingMode = GroundingMode.AUTO
+    contact_finger: str = "index"
+    contact_pixel: tuple | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "mode", GroundingMode(self.mode))
+        if self.id != 0:
+            _require(self.video is not None and self.action is not None
+                     and self.observation is not None,
+                     "ReferenceVideo: a reference with an id needs its "
+                     "video, action and observation")
+
+    @staticmethod
+    def empty() -> "ReferenceVideo":
+        return ReferenceVideo(id=0, video=None, action=None, observation=None)

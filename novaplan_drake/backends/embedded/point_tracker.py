@@ -6,7 +6,8 @@ frames, chained frame to frame from each point's query frame: forwards to
 the last frame and backwards to the first. It reads pixels only, so it works
 on any video, the twin's or a real model's.
 
-Each step is checked forwards-backwards: the point tracked from frame t to
+Each step starts at the point's constant-velocity prediction (so that a
+small, fast object is found), and is checked forwards-backwards: the point tracked from frame t to
 t+1 is tracked back to t, and if it lands more than
 `forward_backward_threshold_px` from where it started (or LK reports
 failure, or it leaves the image) the point is LOST from t+1 on: its pixel is
@@ -73,8 +74,21 @@ class LucasKanadeConfig:
     # OpenCV's minimum eigenvalue of the window's gradient matrix (divided
     # by the window area): untextured windows below it fail.
     min_eigen_threshold: float = 1e-4
+    # Start each step's LK at the point's constant-velocity prediction
+    # (its last step's motion repeated): fast objects then move a few
+    # pixels relative to the guess instead of tens, which LK's pyramid
+    # cannot recover on a small object over a static background.
+    predict_motion: bool = True
+    # Pyramid levels searched around a prediction (the failures are
+    # retried from scratch on all max_pyramid_level levels).
+    predicted_max_pyramid_level: int = 1
     # Forward-backward error above which a step loses the point, pixels.
     forward_backward_threshold_px: float = 1.0
+    # A step fails when the matched LK windows differ by more than this
+    # mean absolute grey level (0..255): rendered and real matches stay
+    # under ~5, a consistent match of unrelated texture is 20 or more
+    # (0 disables the check).
+    max_patch_error: float = 15.0
     # Let lost points come back as themselves (see the module notes).
     reacquire_lost_points: bool = False
     # Surviving neighbours used to predict a lost point (at least 3).
@@ -178,30 +192,81 @@ class EmbeddedPointTracker:
                       config.max_iterations, config.epsilon_px),
             minEigThreshold=config.min_eigen_threshold)
 
-    def _lk(self, image_from, image_to, points, initial=None):
-        """LK of points (N x 2) from one image to another: (result, ok)."""
+    def _lk(self, image_from, image_to, points, initial=None,
+            max_level=None):
+        """LK of points (N x 2) from one image to another.
+
+        Returns (result N x 2, ok N, patch error N): ok is OpenCV's status,
+        the error the mean absolute grey-level difference of the windows.
+        """
         parameters = self._lk_parameters()
+        if max_level is not None:
+            parameters["maxLevel"] = int(max_level)
         start = points.astype(np.float32).reshape(-1, 1, 2)
         if initial is not None:
             guess = initial.astype(np.float32).reshape(-1, 1, 2)
             parameters["flags"] = cv2.OPTFLOW_USE_INITIAL_FLOW
         else:
             guess = None
-        result, status, _ = cv2.calcOpticalFlowPyrLK(
+        result, status, error = cv2.calcOpticalFlowPyrLK(
             image_from, image_to, start, guess, **parameters)
-        return result.reshape(-1, 2).astype(np.float64), status.reshape(
-            -1).astype(bool)
+        return (result.reshape(-1, 2).astype(np.float64),
+                status.reshape(-1).astype(bool),
+                error.reshape(-1).astype(np.float64))
 
-    def _consistent_step(self, image_from, image_to, points):
-        """LK one step with the forward-backward check: (points, ok)."""
-        forward, ok_forward = self._lk(image_from, image_to, points)
-        backward, ok_backward = self._lk(image_to, image_from, forward)
+    def _consistent_step(self, image_from, image_to, points, motion=None,
+                         max_level=None):
+        """LK one step with the forward-backward check: (points, ok).
+
+        `motion` (N x 2, or None) is the expected displacement: the
+        forward pass starts at points + motion, and the backward pass at
+        its result - motion, the same prediction run backwards. (Starting
+        the backward pass at the original points would let a spurious
+        forward match pass the check by converging back to where it began.)
+        A step also fails when the matched windows differ by more than
+        `max_patch_error` grey levels on average: a consistent match of
+        unrelated texture.
+        """
+        config = self.config
+        forward_guess = None if motion is None else points + motion
+        forward, ok_forward, patch_error = self._lk(
+            image_from, image_to, points, initial=forward_guess,
+            max_level=max_level)
+        backward_guess = None if motion is None else forward - motion
+        backward, ok_backward, _ = self._lk(
+            image_to, image_from, forward, initial=backward_guess,
+            max_level=max_level)
         error = np.linalg.norm(backward - points, axis=1)
         height, width = image_to.shape
         ok = (ok_forward & ok_backward
-              & (error <= self.config.forward_backward_threshold_px)
+              & (error <= config.forward_backward_threshold_px)
               & _inside_image(forward, width, height))
+        if config.max_patch_error > 0.0:
+            ok &= patch_error <= config.max_patch_error
         return forward, ok
+
+    def _step(self, image_from, image_to, points, velocities):
+        """One frame-to-frame step of live points: (points, ok).
+
+        With `predict_motion`, LK first starts at the constant-velocity
+        prediction and searches only `predicted_max_pyramid_level` levels
+        (the residual motion is small, and the coarse levels of a small
+        object are mostly background, which drags it to a stop); the
+        points that fail are retried without a guess on the full pyramid.
+        """
+        config = self.config
+        if not config.predict_motion:
+            return self._consistent_step(image_from, image_to, points)
+        moved, ok = self._consistent_step(
+            image_from, image_to, points, velocities,
+            max_level=min(config.predicted_max_pyramid_level,
+                          config.max_pyramid_level))
+        if np.any(~ok):
+            again, ok_again = self._consistent_step(image_from, image_to,
+                                                    points[~ok])
+            moved[~ok] = again
+            ok[~ok] = ok_again
+        return moved, ok
 
     def track_points(self, frames, query_points_px: np.ndarray,
                      query_frame_indices: np.ndarray | int = 0
@@ -254,17 +319,21 @@ class EmbeddedPointTracker:
         num_frames = len(grays)
         for direction in (+1, -1):
             positions = np.where(inside[:, None], queries, np.nan)
+            velocities = np.zeros_like(positions)
             alive = inside.copy()
             frame = query_frame
             while 0 <= frame + direction < num_frames:
                 following = frame + direction
                 stepped = np.full_like(positions, np.nan)
                 if np.any(alive):
-                    moved, ok = self._consistent_step(
-                        grays[frame], grays[following], positions[alive])
+                    moved, ok = self._step(grays[frame], grays[following],
+                                           positions[alive],
+                                           velocities[alive])
                     indices = np.flatnonzero(alive)
                     alive[indices[~ok]] = False
                     stepped[indices[ok]] = moved[ok]
+                    velocities = np.where(alive[:, None],
+                                          stepped - positions, 0.0)
                 seen = alive.copy()
                 if self.config.reacquire_lost_points:
                     stepped, seen = self._reacquire(
@@ -310,20 +379,52 @@ class EmbeddedPointTracker:
         candidates = has_prediction & _inside_image(predicted, width, height)
         if np.any(candidates):
             points = lost[candidates]
-            refined, ok = self._lk(query_gray, gray, queries[points],
-                                   initial=predicted[candidates])
-            back, ok_back = self._lk(gray, query_gray, refined,
-                                     initial=queries[points])
+            refined, ok, patch_error = self._lk(
+                query_gray, gray, queries[points],
+                initial=predicted[candidates])
+            # The backward pass runs the same prediction backwards (see
+            # _consistent_step).
+            motion = predicted[candidates] - queries[points]
+            back, ok_back, _ = self._lk(gray, query_gray, refined,
+                                        initial=refined - motion)
             agree = (
                 ok & ok_back
                 & (np.linalg.norm(refined - predicted[candidates], axis=1)
                    <= config.reacquire_radius_px)
                 & (np.linalg.norm(back - queries[points], axis=1)
                    <= config.forward_backward_threshold_px)
+                & ((config.max_patch_error <= 0.0)
+                   | (patch_error <= config.max_patch_error))
                 & _inside_image(refined, width, height))
             positions[points[agree]] = refined[agree]
             seen[points[agree]] = True
         return positions, seen
+
+
+def visible_only_in_masks(tracks: TrackResult, masks: np.ndarray,
+                          tolerance_px: int = 2) -> TrackResult:
+    """The tracks, visible only where they fall on the masks (T x H x W
+    bool, each dilated by `tolerance_px`); positions are kept."""
+    masks = np.asarray(masks, dtype=bool)
+    num_frames = tracks.tracks_px.shape[0]
+    if masks.ndim != 3 or masks.shape[0] != num_frames:
+        raise ValueError(f"masks must be {num_frames} x H x W, got shape "
+                         f"{masks.shape}")
+    if tolerance_px > 0:
+        size = 2 * tolerance_px + 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        masks = np.stack([cv2.dilate(mask.astype(np.uint8), kernel).astype(
+            bool) for mask in masks])
+    height, width = masks.shape[1:]
+    visibility = tracks.visibility.copy()
+    for frame in range(num_frames):
+        pixels = tracks.tracks_px[frame]
+        seen = np.flatnonzero(visibility[frame])
+        columns = np.clip(np.round(pixels[seen, 0]).astype(int), 0,
+                          width - 1)
+        rows = np.clip(np.round(pixels[seen, 1]).astype(int), 0, height - 1)
+        visibility[frame, seen] = masks[frame, rows, columns]
+    return dc.replace(tracks, visibility=visibility)
 
 
 def lift_tracks_to_3d(tracks: TrackResult, metric_depth: np.ndarray,
@@ -372,6 +473,12 @@ class EmbeddedPointTracker3DConfig:
     # The mask is eroded by this much before picking query points, pixels.
     query_mask_erosion_px: int = 4
     query_quality_level: float = 0.01
+    # A tracked point is visible only where it lies on the object's mask
+    # (dilated by mask_tolerance_px): this hides points covered by the
+    # hand and catches LK drifting onto the background, which the
+    # forward-backward check cannot see (a static match is consistent).
+    require_in_mask: bool = True
+    mask_tolerance_px: int = 2
     # The 2D tracker.
     lucas_kanade: LucasKanadeConfig = dc.field(
         default_factory=LucasKanadeConfig)
@@ -413,7 +520,8 @@ class EmbeddedPointTracker3D:
     depth=None, query_points_px=None, query_frame_index=0)`:
     - the object's query points are Shi-Tomasi corners of its mask in the
       query frame (EmbeddedSegmenter), unless `query_points_px` are given;
-    - 2D tracks come from EmbeddedPointTracker;
+    - 2D tracks come from EmbeddedPointTracker, visible only on the
+      object's mask (`require_in_mask`);
     - `depth` None estimates relative depth with EmbeddedDepthEstimator
       (which needs the twin's hidden DEPTH channel, so `frames` must then be
       the twin's GeneratedVideo); relative depth is calibrated on frame 0
@@ -454,11 +562,12 @@ class EmbeddedPointTracker3D:
         query_frame = int(query_frame_index)
         metadata = {"backend": BACKEND_NAME_3D, "prompt": object_prompt,
                     "query_frame_index": query_frame}
+        config = self.config
+        masks = None
         if query_points_px is None:
             masks = self.segmenter.segment(
                 video, object_prompt,
                 conditioning_observation=conditioning_observation).masks
-            config = self.config
             queries = select_query_points(
                 video.frames[query_frame], masks[query_frame],
                 config.num_query_points, config.query_min_distance_px,
@@ -466,6 +575,16 @@ class EmbeddedPointTracker3D:
                 quality_level=config.query_quality_level)
         else:
             queries = np.asarray(query_points_px, dtype=np.float64)
+            if config.require_in_mask:
+                try:
+                    masks = self.segmenter.segment(
+                        video, object_prompt,
+                        conditioning_observation=(
+                            conditioning_observation)).masks
+                except ValueError as error:
+                    # Explicit queries need no mask; without one the
+                    # in-mask check is skipped, and the metadata says why.
+                    metadata["mask_check_skipped"] = str(error)
         if queries.shape[0] == 0:
             metadata["reason"] = (
                 f"no query points on '{object_prompt}' in frame "
@@ -476,6 +595,9 @@ class EmbeddedPointTracker3D:
                 query_frame_indices=np.zeros(0, np.int64),
                 metadata=metadata)
         tracks = self.tracker.track_points(video, queries, query_frame)
+        if config.require_in_mask and masks is not None:
+            tracks = visible_only_in_masks(tracks, masks,
+                                           config.mask_tolerance_px)
         metric_depth, depth_intrinsics, calibration = self._metric_depth(
             video, conditioning_observation, depth)
         if metric_depth.shape[0] != num_frames:

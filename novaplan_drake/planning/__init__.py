@@ -1,0 +1,1 @@
+"""Planning algorithms (plain functions) that the stage systems call."""
