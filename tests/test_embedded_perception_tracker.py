@@ -18,7 +18,7 @@ from pydrake.systems.sensors import CameraConfig, RgbdSensor
 from novaplan_drake.backends.embedded import hidden
 from novaplan_drake.backends.embedded.point_tracker import (
     EmbeddedPointTracker, EmbeddedPointTracker3D, LucasKanadeConfig,
-    lift_tracks_to_3d, select_query_points)
+    lift_tracks_to_3d, select_query_points, visible_only_in_masks)
 from novaplan_drake.backends.embedded.segmenter import EmbeddedSegmenter
 from novaplan_drake.backends.protocols import (
     DepthResult, PointTracker, PointTracker3D, TrackResult)
@@ -241,6 +241,31 @@ class RenderedBlockTrackingTest(unittest.TestCase):
         flow = result.to_object_flow()
         self.assertEqual(flow.points_C.shape, result.points_C.shape)
 
+    def test_3d_points_off_the_object_mask_are_hidden(self):
+        """Where the labels say the block is covered (its right half from
+        frame 5 on, as a hand would cover it), its points are not
+        visible, while the left half's are."""
+        video = self.scene.video()
+        labels = video.hidden[hidden.LABELS].copy()
+        middles = [int(np.median(np.nonzero(mask)[1]))
+                   for mask in self.scene.block_mask]
+        for frame in range(5, NUM_FRAMES):
+            covered = labels[frame, :, middles[frame]:]
+            covered[covered == self.scene.block_label] = 1
+        channels = dict(video.hidden, **{hidden.LABELS: labels})
+        occluded = GeneratedVideo(frames=video.frames, fps=16.0, prompt="",
+                                  seed=11, backend="embedded_twin",
+                                  hidden=channels)
+        result = EmbeddedPointTracker3D().track_points_3d(
+            occluded, object_prompt="red block",
+            conditioning_observation=self.scene.observation())
+        tracks_u = np.asarray(result.metadata["tracks_2d"].tracks_px)[..., 0]
+        for frame in range(5, NUM_FRAMES):
+            right = tracks_u[frame] > middles[frame] + 4
+            left = tracks_u[frame] < middles[frame] - 4
+            self.assertFalse(np.any(result.visibility[frame][right]))
+            self.assertGreater(result.visibility[frame][left].mean(), 0.8)
+
     def test_3d_tracker_uses_given_metric_depth(self):
         """Metric depth given by the caller is used as is (no
         calibration), and explicit query pixels are honoured."""
@@ -386,6 +411,47 @@ class SyntheticTrackingTest(unittest.TestCase):
                                        queries[n], atol=1e-4)
             np.testing.assert_allclose(
                 tracks.tracks_px[0, n], queries[n] - [frame, 0], atol=0.1)
+
+    def test_motion_prediction_keeps_a_small_fast_object(self):
+        """A 40 px patch accelerating to 29 px per frame over a static
+        texture is lost without the constant-velocity prediction, and
+        kept to under a pixel with it."""
+        background = textured_frames([(0, 0)], size=(120, 320), seed=1)[0]
+        patch = textured_frames([(0, 0)], size=(40, 40), seed=2)[0]
+        s = np.linspace(0.0, 1.0, 16)
+        left = np.round(10 + 230 * (10 * s ** 3 - 15 * s ** 4
+                                    + 6 * s ** 5)).astype(int)
+        frames = np.stack([background] * 16)
+        for t, u in enumerate(left):
+            frames[t, 40:80, u:u + 40] = patch[:40, :40]
+        queries = np.array([[10 + a, 40 + b] for a in range(8, 33, 6)
+                            for b in range(8, 33, 6)], float)
+        plain = EmbeddedPointTracker(LucasKanadeConfig(
+            predict_motion=False)).track_points(frames, queries)
+        self.assertFalse(plain.visibility[8].any())
+        predicted = EmbeddedPointTracker().track_points(frames, queries)
+        visible = predicted.visibility[-1]
+        self.assertGreaterEqual(np.count_nonzero(visible), 6)
+        truth = queries + [left[-1] - 10, 0]
+        errors = np.linalg.norm(predicted.tracks_px[-1][visible]
+                                - truth[visible], axis=1)
+        self.assertLess(errors.max(), 1.0)
+
+    def test_points_off_the_mask_are_not_visible(self):
+        """visible_only_in_masks hides tracked points that fall off the
+        object's (dilated) mask and keeps their positions."""
+        pixels = np.array([[10.0, 10.0], [30.0, 10.0]])
+        tracks = TrackResult(
+            tracks_px=np.repeat(pixels[None], 2, axis=0).astype(np.float32),
+            visibility=np.ones((2, 2), bool), query_points_px=pixels,
+            query_frame_indices=np.zeros(2, np.int64))
+        masks = np.zeros((2, 20, 40), bool)
+        masks[:, 5:15, 5:15] = True
+        masks[1, 5:15, 27:29] = True  # 2 px short of the second point
+        result = visible_only_in_masks(tracks, masks, tolerance_px=2)
+        np.testing.assert_array_equal(result.visibility,
+                                      [[True, False], [True, True]])
+        np.testing.assert_array_equal(result.tracks_px, tracks.tracks_px)
 
     def test_bad_queries_are_named(self):
         """Malformed queries and query frames are refused, naming them."""

@@ -46,8 +46,8 @@ The algorithm:
 5. Score in [0, 1], a weighted sum (weights in the config):
    antipodality (1 - worst normal angle / cone angle), approach preference
    ((1 + cos of the angle to the preferred approach) / 2), centring
-   (exp(-(d / centring_scale_m)^2), d the TCP's distance to the object
-   cloud's centroid), pad coverage (the share of a 4 x 4 grid over each pad
+   (exp(-(d / centring_scale_m)^2), d the TCP's distance to the centre of
+   the object's extent along the world axes), pad coverage (the share of a 4 x 4 grid over each pad
    that touches the object, the smaller of the two pads), clearance (the
    scene's distance to the gripper's boxes, capped at clearance_cap_m).
 6. Non-maximum suppression (translation and rotation, up to the half-turn
@@ -353,7 +353,7 @@ class AntipodalGraspProposer:
         for first in unpaired[:config.max_single_view_samples]:
             contacts.append((objects[first], -normals[first], None))
         candidates = []
-        centroid = objects.mean(axis=0)
+        centroid = self._object_centre_F(objects)
         radius = self._gripper_radius()
         approach_F = self.preferred_approach_F()
         for centre, closing, worst_angle in contacts:
@@ -372,6 +372,19 @@ class AntipodalGraspProposer:
                                metadata={"backend": BACKEND_NAME,
                                          **candidate})
                 for candidate in kept]
+
+    def _object_centre_F(self, objects_F: np.ndarray) -> np.ndarray:
+        """The middle of the object's extent along the world axes.
+
+        The box centre (between the 1st and 99th percentiles, to ignore
+        stray points) rather than the centroid: a cloud seen from one side
+        and above is dense on its top face, which would pull the centroid
+        and so the grasp up towards the top edge.
+        """
+        R_WF = self.X_WF.rotation().matrix()
+        objects_W = objects_F @ R_WF.T
+        low, high = np.percentile(objects_W, [1.0, 99.0], axis=0)
+        return R_WF.T @ (0.5 * (low + high))
 
     def _gripper_radius(self) -> float:
         """A sphere about the TCP that holds all the gripper's boxes."""

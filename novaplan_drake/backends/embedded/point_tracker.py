@@ -1,35 +1,44 @@
 """The embedded point trackers: pyramidal Lucas-Kanade on the real pixels.
 
 `EmbeddedPointTracker` (the PointTracker role) tracks query pixels with
-OpenCV's pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK) on the grayscale
-frames, chained frame to frame from each point's query frame: forwards to
-the last frame and backwards to the first. It reads pixels only, so it works
-on any video, the twin's or a real model's.
+OpenCV's pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK, 21 px window, 3
+pyramid levels) on the grayscale frames, chained frame to frame from each
+point's query frame: forwards to the last frame and backwards to the first.
+It reads pixels only, so it works on any video, the twin's or a real
+model's.
 
-Each step starts at the point's constant-velocity prediction (so that a
-small, fast object is found), and is checked forwards-backwards: the point tracked from frame t to
-t+1 is tracked back to t, and if it lands more than
-`forward_backward_threshold_px` from where it started (or LK reports
-failure, or it leaves the image) the point is LOST from t+1 on: its pixel is
-NaN and its visibility False. A lost point never comes back by being
-re-detected as a new feature, which would silently give its identity to
-another surface point. With `reacquire_lost_points` it may come back as
-ITSELF: its position in each later frame is predicted by a 2D similarity
-(rotation, uniform scale, translation; cv2.estimateAffinePartial2D with
-RANSAC) fitted from the query-frame positions of its nearest surviving
-neighbours to their current positions, which carries the point's identity
-as long as the neighbourhood moves rigidly in the image. The prediction is
-kept as the tracker's best guess with visibility False (an occluded point,
-TrackResult's convention); it becomes visible again only when LK from the
-query frame's appearance, started at the prediction, lands within
-`reacquire_radius_px` of it and passes the forward-backward check against
-the query pixel.
+Each step starts at the point's constant-velocity prediction (its last
+step repeated) on a shallow pyramid, and falls back to a search from
+scratch on the full pyramid; a small object moving fast over a static
+background is lost otherwise. Each step is then checked: the point tracked
+from frame t to t+1 is tracked back to t, and if it lands more than
+`forward_backward_threshold_px` from where it started, or the two LK
+windows differ by more than `max_patch_error` grey levels on average, or
+LK reports failure, or it leaves the image, the point is LOST from t+1 on:
+its pixel is NaN and its visibility False.
+
+A lost point is never re-seeded: a new feature detected later would
+silently give its identity to another surface point. With
+`reacquire_lost_points` (off by default) it may come back as ITSELF: in
+each later frame its position is predicted by a 2D similarity (rotation,
+uniform scale, translation; cv2.estimateAffinePartial2D with RANSAC)
+fitted from the query-frame positions of its nearest surviving neighbours
+to their current positions, which carries its identity as long as the
+neighbourhood moves rigidly in the image. The prediction is kept as the
+tracker's best guess with visibility False (TrackResult's convention for
+an occluded point); it becomes visible again only when LK from the query
+frame's appearance, started at the prediction, lands within
+`reacquire_radius_px` of it and passes the same forward-backward and patch
+checks against the query pixel. With no surviving neighbours nothing can
+come back.
 
 `select_query_points` picks query pixels on an object: the strongest
 Shi-Tomasi corners (cv2.goodFeaturesToTrack) inside the eroded mask, since
 LK needs texture under its window. `EmbeddedPointTracker3D` (the
 PointTracker3D role) segments the object, picks query points, tracks them in
-2D and lifts the tracks with metric depth (bilinear sampling,
+2D, hides points that leave the object's mask (covered by the hand, or
+drifted onto the background, which a forward-backward check cannot see),
+and lifts the tracks with metric depth (bilinear sampling,
 grounding/depth.py) to the video's camera frame.
 
 Empty results, not errors: an empty mask gives no query points (a 0 x 2
@@ -531,8 +540,8 @@ class EmbeddedPointTracker3D:
     - the depth grid's intrinsics are `depth.intrinsics`, else those of the
       conditioning observation scaled to the depth grid.
     metadata holds the calibration ("depth_calibration", None for metric
-    input), the query pixels ("query_points_px"), the query frame and the
-    prompt. Track3DResult.to_object_flow()
+    input), the query pixels ("query_points_px"), the 2D tracks
+    ("tracks_2d", a TrackResult), the query frame and the prompt. Track3DResult.to_object_flow()
     gives the grounding's ObjectFlow.
     """
 
@@ -608,6 +617,7 @@ class EmbeddedPointTracker3D:
         metadata["depth_calibration"] = calibration
         metadata["num_query_points"] = int(queries.shape[0])
         metadata["query_points_px"] = queries
+        metadata["tracks_2d"] = tracks
         return Track3DResult(points_C=result.points_C,
                              visibility=result.visibility,
                              query_frame_indices=result.query_frame_indices,
