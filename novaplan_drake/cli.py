@@ -82,6 +82,24 @@ def _imagine(args) -> int:
     return 0
 
 
+def _backends_check(args) -> int:
+    from novaplan_drake.backends.config import check_backends
+    from novaplan_drake.scenario import load_scenario
+    scenario = load_scenario(filename=args.scenario_file,
+                             scenario_name=args.scenario_name,
+                             scenario_text=args.scenario_text)
+    rows = check_backends(scenario.backends)
+    if args.json:
+        print(json.dumps(rows, sort_keys=True))
+    else:
+        for row in rows:
+            state = "ok  " if row["answers"] else "DOWN"
+            url = f" {row['url']}" if "url" in row else ""
+            print(f"{state} {row['role']:<14} {row['implementation']}{url}"
+                  f"  {row['detail']}")
+    return 0 if all(row["answers"] for row in rows) else 1
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="novaplan",
@@ -119,6 +137,17 @@ def make_parser() -> argparse.ArgumentParser:
                          help="override the twin's artifact severity")
     imagine.add_argument("--out", required=True, help="output folder")
     imagine.set_defaults(handler=_imagine)
+
+    backends = commands.add_parser(
+        "backends", help="the model backends of a scenario")
+    backend_commands = backends.add_subparsers(dest="backends",
+                                               required=True)
+    check = backend_commands.add_parser(
+        "check", help="which implementation serves each role, and whether "
+                      "it answers")
+    _add_scenario_arguments(check, "PickPlace")
+    check.add_argument("--json", action="store_true")
+    check.set_defaults(handler=_backends_check)
 
     bench = commands.add_parser("bench", help="run a benchmark")
     benches = bench.add_subparsers(dest="bench", required=True)

@@ -48,7 +48,7 @@ from pydrake.geometry import Box
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
-from pydrake.multibody.tree import ScopedName
+from pydrake.multibody.tree import BodyIndex, ScopedName
 from pydrake.planning import RobotDiagramBuilder, SceneGraphCollisionChecker
 from pydrake.solvers import Solve
 
@@ -405,11 +405,16 @@ def make_transit_collision_model(
     # business, not the directives'.
     static = {body.index() for body in plant.GetBodiesWeldedTo(
         plant.world_body())}
-    for index in range(plant.num_bodies()):
-        body = plant.get_body(type(plant.world_body().index())(index))
-        if (body.index() not in static
-                and not checker.IsPartOfRobot(body)):
-            checker.SetCollisionFilteredWithAllBodies(body.index())
+    all_bodies = [plant.get_body(BodyIndex(i))
+                  for i in range(plant.num_bodies())]
+    robot_bodies = [body for body in all_bodies
+                    if checker.IsPartOfRobot(body)]
+    for body in all_bodies:
+        if body.index() in static or checker.IsPartOfRobot(body):
+            continue
+        for robot_body in robot_bodies:
+            checker.SetCollisionFilteredBetween(robot_body.index(),
+                                                body.index(), True)
 
     model = TransitCollisionModel(
         robot_diagram=robot_diagram, checker=checker, arm=arm,
@@ -573,7 +578,7 @@ def _seed_ompl(seed: int) -> None:
     # has begun, even though the restart works: silence it here.)
     ou.setLogLevel(ou.LogLevel.LOG_NONE)
     try:
-        ou.RNG.setSeed(max(int(seed), 1))  # 0 is not a valid OMPL seed
+        ou.RNG.setSeed(int(seed) + 1)  # 0 is not a valid OMPL seed
     finally:
         ou.setLogLevel(ou.LogLevel.LOG_WARN)
 
@@ -671,21 +676,8 @@ def _without_duplicates(waypoints, tolerance=1e-9):
     return np.array(kept)
 
 
-def shortcut_path(collision_model: TransitCollisionModel, waypoints,
-                  gripper_opening: float | None, iterations: int = 60,
-                  seed: int = 0) -> np.ndarray:
-    """A shorter path with the same ends, every new edge checked.
-
-    First greedy pruning (from each kept waypoint, jump to the farthest
-    one reachable by a free edge), then `iterations` random shortcuts
-    between two points on different edges, kept when free and shorter.
-    """
-    path = _without_duplicates(np.asarray(waypoints, dtype=float))
-
-    def is_edge_free(q_a, q_b):
-        return collision_model.is_edge_collision_free(q_a, q_b,
-                                                      gripper_opening)
-
+def _prune_greedily(path, is_edge_free):
+    # From each kept waypoint, jump to the farthest one a free edge reaches.
     pruned, i = [path[0]], 0
     while i < len(path) - 1:
         j = len(path) - 1
@@ -693,8 +685,29 @@ def shortcut_path(collision_model: TransitCollisionModel, waypoints,
             j -= 1
         pruned.append(path[j])
         i = j
-    path = np.array(pruned)
+    return np.array(pruned)
 
+
+def shortcut_path(collision_model: TransitCollisionModel, waypoints,
+                  gripper_opening: float | None, iterations: int = 60,
+                  seed: int = 0, cost=path_length) -> np.ndarray:
+    """A cheaper path with the same ends, every new edge checked.
+
+    Greedy pruning, then `iterations` random shortcuts between two points on
+    different edges (kept when the edge is free and `cost` drops), then
+    greedy pruning again. `cost` maps waypoints to a number: the joint-space
+    length by default; the transit passes its execution time, so that a
+    shortcut that adds corners (each a stop) is not taken for nothing.
+    Removing a waypoint never costs more (both costs are subadditive).
+    """
+    path = _without_duplicates(np.asarray(waypoints, dtype=float))
+
+    def is_edge_free(q_a, q_b):
+        return collision_model.is_edge_collision_free(q_a, q_b,
+                                                      gripper_opening)
+
+    path = _prune_greedily(path, is_edge_free)
+    path_cost = cost(path)
     generator = np.random.default_rng(seed)
     for _ in range(iterations):
         if len(path) < 3:
@@ -704,13 +717,16 @@ def shortcut_path(collision_model: TransitCollisionModel, waypoints,
         a, b = np.sort(generator.uniform(0.0, cumulative[-1], 2))
         index_a, q_a = _point_on_path(path, cumulative, a)
         index_b, q_b = _point_on_path(path, cumulative, b)
-        if index_a == index_b or not is_edge_free(q_a, q_b):
+        if index_a == index_b:
             continue
         candidate = _without_duplicates(np.vstack(
             [path[:index_a + 1], q_a, q_b, path[index_b + 1:]]))
-        if path_length(candidate) < path_length(path) - 1e-9:
-            path = candidate
-    return path
+        candidate_cost = cost(candidate)
+        # Cost first: it is cheaper than the edge test.
+        if (candidate_cost < path_cost - 1e-9
+                and is_edge_free(q_a, q_b)):
+            path, path_cost = candidate, candidate_cost
+    return _prune_greedily(path, is_edge_free)
 
 
 def find_colliding_edge(collision_model: TransitCollisionModel, waypoints,
@@ -904,11 +920,12 @@ def plan_transit_to_configuration(
     with collision_model.padding_as(padding):
         for name, q in (("start", q_start), ("goal", q_goal)):
             if not collision_model.is_collision_free(q, gripper_opening):
+                pairs = collision_model.describe_collisions(q,
+                                                            gripper_opening)
                 return TransitPlan(
                     success=False, q_goal=q_goal, timings=timings,
                     reason=(f"{FailureKind.COLLISION}: the transit's {name} "
-                            f"configuration is in collision ("
-                            f"{collision_model.describe_collisions(q, gripper_opening)})"))  # noqa: E501
+                            f"configuration is in collision ({pairs})"))
         path = plan_joint_path(collision_model, q_start, q_goal,
                                gripper_opening, lower, upper, config)
         timings["planning"] = path.seconds
@@ -917,14 +934,22 @@ def plan_transit_to_configuration(
                                q_goal=q_goal, used_planner=True,
                                padding=padding, timings=timings)
         started = time.perf_counter()
+        limits = transit_limits(arm_model, config)
+
+        def duration(waypoints):
+            return time_parameterize_path(
+                waypoints, *limits,
+                min_segment_duration=config.min_segment_duration).duration
+
         waypoints = (shortcut_path(collision_model, path.waypoints,
                                    gripper_opening,
-                                   config.shortcut_iterations, config.seed)
+                                   config.shortcut_iterations, config.seed,
+                                   cost=duration)
                      if path.used_planner else path.waypoints)
         timings["shortcut"] = time.perf_counter() - started
         started = time.perf_counter()
         trajectory = time_parameterize_path(
-            waypoints, *transit_limits(arm_model, config),
+            waypoints, *limits,
             min_segment_duration=config.min_segment_duration)
         timings["parameterization"] = time.perf_counter() - started
         # The timed trajectory lies exactly on these edges: check them all

@@ -47,11 +47,18 @@ The algorithm:
    antipodality (1 - worst normal angle / cone angle), approach preference
    ((1 + cos of the angle to the preferred approach) / 2), centring
    (exp(-(d / centring_scale_m)^2), d the TCP's distance to the centre of
-   the object's extent along the world axes), pad coverage (the share of a 4 x 4 grid over each pad
-   that touches the object, the smaller of the two pads), clearance (the
-   scene's distance to the gripper's boxes, capped at clearance_cap_m).
+   the object's extent along the world axes), pad coverage (the share of
+   a 4 x 4 grid over each pad that touches the object, the smaller of the
+   two pads), clearance (the scene's distance to the gripper's boxes,
+   capped at clearance_cap_m).
 6. Non-maximum suppression (translation and rotation, up to the half-turn
    symmetry), best first; X_OG in the object frame O (X_FO, default O = F).
+
+Each GraspCandidate's `opening` is the width between the pads at contact;
+its metadata holds "pregrasp_opening" (the opening to approach with: the
+width plus the margins, within the stroke), "single_view",
+"antipodal_angle_deg" (None for single-view contacts), "scene_clearance_m"
+and the score's terms ("score_terms").
 
 Returns an empty list (not an error) when the cloud is too small or no
 candidate survives (e.g. an object wider than the stroke); malformed input

@@ -541,8 +541,8 @@ class EmbeddedPointTracker3D:
       conditioning observation scaled to the depth grid.
     metadata holds the calibration ("depth_calibration", None for metric
     input), the query pixels ("query_points_px"), the 2D tracks
-    ("tracks_2d", a TrackResult), the query frame and the prompt. Track3DResult.to_object_flow()
-    gives the grounding's ObjectFlow.
+    ("tracks_2d", a TrackResult), the query frame and the prompt.
+    Track3DResult.to_object_flow() gives the grounding's ObjectFlow.
     """
 
     def __init__(self, config: EmbeddedPointTracker3DConfig | None = None):

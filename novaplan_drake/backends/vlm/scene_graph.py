@@ -1,0 +1,981 @@
+"""A scene graph perceived from one RGB(-D) image, for the embedded VLM.
+
+What the embedded reasoner knows beforehand is what a person told a real
+vision-language model in its prompt: the task's object catalogue (2-inch
+cubes `block_<colour>` and open sorting bins `bin_<colour>`, see
+models/author_models.py) and its colour palette. What it reads is the image:
+an `Observation` (rgb, depth, intrinsics, X_WC) or a bare RGB array (a
+video frame) seen by a known camera. It never reads simulator state, labels
+or any hidden channel of a generated video (shared/DESIGN.md section 5).
+
+Perception, per image:
+
+1. Colour masks. Each palette colour is an HSV range of the embedded
+   segmenter's palette (`PALETTE_HSV_RANGES`, saturation >= 150 so the oak
+   table and greys stay out), cleaned by a 3x3 close. The skin of the
+   human hand drawn by video models is its own mask (`skin_mask`).
+2. Objects. Each connected region of a colour is a candidate. With depth,
+   its pixels are lifted to world points (pinhole model + X_WC): a
+   footprint wider than 10 cm is a bin, else a block. Without depth, a
+   region more than three times the area a block would cover there is a
+   bin. One object per kind and colour (the catalogue's names are unique).
+3. Poses. Every object is fitted by its silhouette: the catalogue box at a
+   hypothesised bottom height h (its support plane) is projected through
+   the camera, and (x, y, yaw) is solved so that the projected silhouette,
+   minus the pixels other objects and the hand cover, has the centroid of
+   the observed mask (Gauss-Newton on the centroid, yaw by IoU). The same
+   estimator runs on depth images and on bare frames, so poses from a real
+   frame and a video frame are comparable to a few millimetres. With
+   depth, h comes from the top of the lifted points, snapped to a
+   supporting surface below (table, a block's top, a bin floor) when within
+   1.5 cm. Without depth, each support hypothesis (table, bin floor, the
+   top of each other block or of a known `prior` object) is fitted and the
+   best supported one wins (IoU, plus a small prior for resting on an
+   object that is under it).
+4. Relations. A block whose bottom is at a block's top and whose centre is
+   over that block is `on` it; at a bin floor inside its walls it is `in`
+   the bin; at the table it is `on` the table; otherwise its support is
+   `unknown` (held, tilted or in the air). An object known from a `prior`
+   graph whose silhouette is unchanged keeps its prior height.
+   `inside_drawer` is reserved for catalogue drawers (no drawer models yet).
+5. Visibility. `visible_fraction` is the observed area over the area of
+   the fitted silhouette; `occluded_by` names the objects (or "hand") that
+   cover the missing part; `truncated` marks masks cut by the image border.
+
+Colour masks of the same colour are one object per kind: a block of the
+same colour as a bin it touches from outside merges with it (a depth image
+still finds a same-colour block inside its bin, from the points above the
+floor between the walls).
+"""
+
+import dataclasses as dc
+import math
+
+import cv2
+import numpy as np
+from pydrake.math import RigidTransform
+
+from novaplan_drake.backends.embedded.segmenter import (
+    PALETTE_HSV_RANGES,
+    PALETTE_MIN_SATURATION,
+    PALETTE_MIN_VALUE,
+)
+from novaplan_drake.types import CameraIntrinsics, Observation
+
+# The catalogue (models/author_models.py): 2-inch cubes and open bins whose
+# model origin is the centre of the bottom face; the table top is z = 0.
+BLOCK_SIZE = 0.0508
+BIN_OUTER = (0.16, 0.16, 0.065)
+BIN_WALL = 0.005
+BIN_FLOOR = 0.005
+TABLE_Z = 0.0
+PALETTE = ("red", "orange", "yellow", "green", "blue", "purple")
+BLOCK_COLOURS = PALETTE
+BIN_COLOURS = ("red", "blue", "yellow")
+KINDS = ("block", "bin")
+
+# The hand a video model draws (hand_model.SKIN_RGBA ~ RGB(222, 171, 140)):
+# an orange hue at low saturation, brighter than the shaded table.
+SKIN_HUE = (2, 22)
+SKIN_SATURATION = (45, 145)
+SKIN_MIN_VALUE = 110
+
+SUPPORT_TABLE = "table"
+SUPPORT_UNKNOWN = "unknown"
+
+
+class PerceptionError(ValueError):
+    """An image the scene-graph perception cannot read."""
+
+
+# --------------------------------------------------------------------------
+# The camera.
+
+@dc.dataclass(frozen=True)
+class CameraModel:
+    """A pinhole camera with its pose: what lifts pixels to the world."""
+
+    intrinsics: CameraIntrinsics
+    X_WC: RigidTransform
+
+    @staticmethod
+    def from_observation(observation: Observation) -> "CameraModel":
+        return CameraModel(observation.intrinsics, observation.X_WC)
+
+    def scaled_to(self, width: int, height: int) -> "CameraModel":
+        if (width, height) == (self.intrinsics.width, self.intrinsics.height):
+            return self
+        return CameraModel(self.intrinsics.scaled_to(width, height),
+                           self.X_WC)
+
+    @property
+    def position_W(self) -> np.ndarray:
+        return np.asarray(self.X_WC.translation())
+
+    def project(self, p_W) -> np.ndarray:
+        """Pixels (N x 2) of world points (N x 3); NaN behind the camera."""
+        p_W = np.atleast_2d(np.asarray(p_W, dtype=float))
+        X_CW = self.X_WC.inverse()
+        p_C = p_W @ X_CW.rotation().matrix().T + X_CW.translation()
+        k = self.intrinsics
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = k.fx * p_C[:, 0] / p_C[:, 2] + k.cx
+            v = k.fy * p_C[:, 1] / p_C[:, 2] + k.cy
+        uv = np.stack([u, v], axis=1)
+        uv[p_C[:, 2] <= 1e-6] = np.nan
+        return uv
+
+    def ray_W(self, uv) -> np.ndarray:
+        """The unit direction, in the world, of the ray through a pixel."""
+        k = self.intrinsics
+        d_C = np.array([(uv[0] - k.cx) / k.fx, (uv[1] - k.cy) / k.fy, 1.0])
+        d_W = self.X_WC.rotation().matrix() @ d_C
+        return d_W / np.linalg.norm(d_W)
+
+    def ray_plane(self, uv, z: float) -> np.ndarray | None:
+        """Where the ray through pixel uv meets the plane z (world)."""
+        direction = self.ray_W(uv)
+        origin = self.position_W
+        if abs(direction[2]) < 1e-9:
+            return None
+        t = (z - origin[2]) / direction[2]
+        if t <= 0:
+            return None
+        return origin + t * direction
+
+    def lift(self, us, vs, depths) -> np.ndarray:
+        """World points (N x 3) of pixels at depths z (camera frame)."""
+        k = self.intrinsics
+        x = (us - k.cx) * depths / k.fx
+        y = (vs - k.cy) * depths / k.fy
+        p_C = np.stack([x, y, depths], axis=1)
+        return p_C @ self.X_WC.rotation().matrix().T + self.X_WC.translation()
+
+    def metres_per_pixel(self, p_W) -> float:
+        """The size of one pixel at a world point, roughly (m)."""
+        X_CW = self.X_WC.inverse()
+        z = float((X_CW @ np.asarray(p_W, dtype=float))[2])
+        return max(z, 1e-6) / math.sqrt(self.intrinsics.fx
+                                        * self.intrinsics.fy)
+
+
+# --------------------------------------------------------------------------
+# Masks.
+
+def _hsv(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
+
+
+def colour_masks(rgb: np.ndarray, colours=PALETTE, *, hsv=None,
+                 close_px: int = 1) -> dict:
+    """A cleaned boolean mask per palette colour."""
+    hsv = _hsv(rgb) if hsv is None else hsv
+    hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    strong = (saturation >= PALETTE_MIN_SATURATION) & (
+        value >= PALETTE_MIN_VALUE)
+    kernel = np.ones((2 * close_px + 1,) * 2, np.uint8) if close_px else None
+    masks = {}
+    for colour in colours:
+        mask = np.zeros(hue.shape, bool)
+        for low, high in PALETTE_HSV_RANGES[colour]:
+            mask |= (hue >= low) & (hue <= high)
+        mask &= strong
+        if kernel is not None and mask.any():
+            mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE,
+                                    kernel).astype(bool)
+        masks[colour] = mask
+    return masks
+
+
+def skin_mask(rgb: np.ndarray, *, hsv=None) -> np.ndarray:
+    """Pixels of the skin-coloured hand that video models draw."""
+    hsv = _hsv(rgb) if hsv is None else hsv
+    hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    return ((hue >= SKIN_HUE[0]) & (hue <= SKIN_HUE[1])
+            & (saturation >= SKIN_SATURATION[0])
+            & (saturation <= SKIN_SATURATION[1])
+            & (value >= SKIN_MIN_VALUE))
+
+
+def components(mask: np.ndarray, min_area: int) -> list:
+    """Connected regions (as boolean masks) of at least min_area pixels,
+    largest first."""
+    if not mask.any():
+        return []
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        mask.astype(np.uint8), connectivity=8)
+    order = sorted(range(1, count), key=lambda i: -stats[i,
+                                                         cv2.CC_STAT_AREA])
+    return [labels == i for i in order
+            if stats[i, cv2.CC_STAT_AREA] >= min_area]
+
+
+def centroid(mask: np.ndarray) -> np.ndarray | None:
+    vs, us = np.nonzero(mask)
+    if us.size == 0:
+        return None
+    return np.array([us.mean(), vs.mean()])
+
+
+def mask_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """The smallest pixel distance between two masks (inf if one is
+    empty)."""
+    if not a.any() or not b.any():
+        return math.inf
+    distance = cv2.distanceTransform((~b).astype(np.uint8), cv2.DIST_L2, 3)
+    return float(distance[a].min())
+
+
+# --------------------------------------------------------------------------
+# Silhouette fitting.
+
+def box_corners_W(xy, yaw: float, bottom_z: float, size) -> np.ndarray:
+    """The 8 corners of an upright box (bottom face at bottom_z)."""
+    sx, sy, sz = (np.asarray(size, dtype=float) / 2.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = []
+    for dx in (-sx, sx):
+        for dy in (-sy, sy):
+            for z in (bottom_z, bottom_z + 2 * sz):
+                corners.append([xy[0] + c * dx - s * dy,
+                                xy[1] + s * dx + c * dy, z])
+    return np.array(corners)
+
+
+@dc.dataclass(frozen=True)
+class BoxFit:
+    """A box fitted to a mask at a given bottom height."""
+
+    xy: np.ndarray
+    yaw: float
+    bottom_z: float
+    iou: float
+    predicted_area: float  # pixels of the unoccluded silhouette
+    visible_fraction: float  # observed area / predicted area
+    hidden_by: dict  # occluder name -> fraction of the silhouette hidden
+
+
+_SUPERSAMPLE = 4
+
+
+class _Crop:
+    """A supersampled window around a mask, where silhouettes are drawn."""
+
+    def __init__(self, mask, occluders: dict, margin_px: float):
+        vs, us = np.nonzero(mask)
+        height, width = mask.shape
+        span = max(us.max() - us.min(), vs.max() - vs.min()) + 1
+        margin = int(math.ceil(max(4.0, margin_px, 0.75 * span)))
+        self.u0 = max(0, int(us.min()) - margin)
+        self.v0 = max(0, int(vs.min()) - margin)
+        u1 = min(width, int(us.max()) + margin + 1)
+        v1 = min(height, int(vs.max()) + margin + 1)
+        self.shape = ((v1 - self.v0) * _SUPERSAMPLE,
+                      (u1 - self.u0) * _SUPERSAMPLE)
+        self.mask = self._up(mask[self.v0:v1, self.u0:u1])
+        self.observed_area = float(mask.sum())
+        self.observed_centroid = centroid(mask)
+        self.occluders = {name: self._up(m[self.v0:v1, self.u0:u1])
+                          for name, m in occluders.items()
+                          if m[self.v0:v1, self.u0:u1].any()}
+        self.any_occluder = np.zeros(self.shape, bool)
+        for m in self.occluders.values():
+            self.any_occluder |= m
+        grid_v, grid_u = np.mgrid[0:self.shape[0], 0:self.shape[1]]
+        self.u_of = self.u0 + (grid_u + 0.5) / _SUPERSAMPLE - 0.5
+        self.v_of = self.v0 + (grid_v + 0.5) / _SUPERSAMPLE - 0.5
+
+    @staticmethod
+    def _up(m):
+        return np.repeat(np.repeat(m, _SUPERSAMPLE, 0), _SUPERSAMPLE, 1)
+
+    def silhouette(self, uv: np.ndarray) -> np.ndarray:
+        """The convex silhouette of projected points, in the window."""
+        out = np.zeros(self.shape, np.uint8)
+        if not np.all(np.isfinite(uv)):
+            return out.astype(bool)
+        local = np.empty_like(uv)
+        local[:, 0] = (uv[:, 0] - self.u0 + 0.5) * _SUPERSAMPLE - 0.5
+        local[:, 1] = (uv[:, 1] - self.v0 + 0.5) * _SUPERSAMPLE - 0.5
+        hull = cv2.convexHull(np.round(local * 16).astype(np.int32))
+        cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=4)
+        return out.astype(bool)
+
+
+def _full_area(uv: np.ndarray) -> float:
+    """The area (pixels) of the convex hull of projected points."""
+    if not np.all(np.isfinite(uv)):
+        return 0.0
+    hull = cv2.convexHull(uv.astype(np.float32))
+    return float(cv2.contourArea(hull))
+
+
+def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
+            bottom_z: float, xy0=None, *, yaw_step_deg: float = 15.0,
+            iterations: int = 6) -> BoxFit | None:
+    """Fits an upright box of `size` standing at `bottom_z` to `mask`.
+
+    `occluders` maps names to masks of what may hide the box (other
+    objects, the hand). Returns None when the mask is empty or the plane is
+    not in front of the camera.
+    """
+    if not mask.any():
+        return None
+    size = np.asarray(size, dtype=float)
+    observed = centroid(mask)
+    if xy0 is None:
+        p = camera.ray_plane(observed, bottom_z + size[2] / 2)
+        if p is None:
+            return None
+        xy0 = p[:2]
+    crop = _Crop(mask, occluders, margin_px=4)
+
+    def render(xy, yaw):
+        uv = camera.project(box_corners_W(xy, yaw, bottom_z, size))
+        return uv, crop.silhouette(uv)
+
+    def visible_centroid(silhouette):
+        visible = silhouette & ~crop.any_occluder
+        if not visible.any():
+            return None
+        return np.array([crop.u_of[visible].mean(), crop.v_of[visible].mean()])
+
+    def refine(xy, yaw):
+        xy = np.array(xy, dtype=float)
+        step = 0.002
+        for _ in range(iterations):
+            _, silhouette = render(xy, yaw)
+            predicted = visible_centroid(silhouette)
+            if predicted is None:
+                return xy
+            jacobian = np.zeros((2, 2))
+            for axis in range(2):
+                shifted = xy.copy()
+                shifted[axis] += step
+                c = camera.project([[shifted[0], shifted[1],
+                                     bottom_z + size[2] / 2]])[0]
+                c0 = camera.project([[xy[0], xy[1],
+                                      bottom_z + size[2] / 2]])[0]
+                jacobian[:, axis] = (c - c0) / step
+            try:
+                delta = np.linalg.solve(jacobian, observed - predicted)
+            except np.linalg.LinAlgError:
+                return xy
+            delta = np.clip(delta, -0.05, 0.05)
+            xy = xy + delta
+            if np.linalg.norm(delta) < 1e-4:
+                break
+        return xy
+
+    def iou_of(silhouette):
+        visible = silhouette & ~crop.any_occluder
+        union = (visible | crop.mask).sum()
+        return float((visible & crop.mask).sum()) / max(float(union), 1.0)
+
+    period = 90.0 if abs(size[0] - size[1]) < 1e-6 else 180.0
+    best = None
+    xy = np.asarray(xy0, dtype=float)
+    for yaw_deg in np.arange(0.0, period, yaw_step_deg):
+        yaw = math.radians(yaw_deg)
+        candidate_xy = refine(xy, yaw)
+        _, silhouette = render(candidate_xy, yaw)
+        score = iou_of(silhouette)
+        if best is None or score > best[0]:
+            best = (score, candidate_xy, yaw)
+    # Refine the yaw around the best coarse value.
+    score, xy, yaw = best
+    for delta_deg in (-yaw_step_deg / 3, yaw_step_deg / 3,
+                      -2 * yaw_step_deg / 3, 2 * yaw_step_deg / 3):
+        candidate_yaw = yaw + math.radians(delta_deg)
+        candidate_xy = refine(xy, candidate_yaw)
+        candidate_score = iou_of(render(candidate_xy, candidate_yaw)[1])
+        if candidate_score > score:
+            score, xy, yaw = candidate_score, candidate_xy, candidate_yaw
+    uv, silhouette = render(xy, yaw)
+    predicted_area = _full_area(uv)
+    silhouette_area = max(float(silhouette.sum()), 1.0)
+    hidden = silhouette & ~crop.mask
+    hidden_by = {}
+    for name, occluder in crop.occluders.items():
+        fraction = float((hidden & occluder).sum()) / silhouette_area
+        if fraction >= 0.05:
+            hidden_by[name] = round(fraction, 3)
+    return BoxFit(xy=xy, yaw=float(math.remainder(yaw, math.radians(period))),
+                  bottom_z=float(bottom_z), iou=score,
+                  predicted_area=predicted_area,
+                  visible_fraction=min(1.0, crop.observed_area
+                                       / max(predicted_area, 1.0)),
+                  hidden_by=hidden_by)
+
+
+# --------------------------------------------------------------------------
+# The scene graph.
+
+@dc.dataclass(frozen=True)
+class PerceivedObject:
+    """One object of the scene graph, in the world frame."""
+
+    name: str  # catalogue name, e.g. block_red
+    kind: str  # block | bin
+    colour: str
+    position_W: np.ndarray  # centre of its box (m)
+    yaw: float  # about world z (rad)
+    size: np.ndarray  # box extents (m)
+    support: str = SUPPORT_UNKNOWN  # "table", an object name, or unknown
+    relation: str = ""  # on | in | inside_drawer | "" (unknown support)
+    visible_fraction: float = 1.0
+    occluded_by: tuple = ()
+    truncated: bool = False  # the mask touches the image border
+    pixel_centroid: tuple = (math.nan, math.nan)
+    mask_area: int = 0
+    fit_iou: float = 0.0
+    from_depth: bool = False
+
+    @property
+    def bottom_z(self) -> float:
+        return float(self.position_W[2] - self.size[2] / 2)
+
+    @property
+    def top_z(self) -> float:
+        return float(self.position_W[2] + self.size[2] / 2)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.asarray(self.position_W[:2], dtype=float)
+
+    def summary(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "colour": self.colour,
+                "position_W": [round(float(x), 4) for x in self.position_W],
+                "yaw_deg": round(math.degrees(self.yaw), 1),
+                "support": self.support, "relation": self.relation,
+                "visible_fraction": round(self.visible_fraction, 3),
+                "occluded_by": list(self.occluded_by),
+                "truncated": self.truncated}
+
+
+@dc.dataclass(frozen=True)
+class SceneGraph:
+    """The objects seen in one image and how they rest on each other."""
+
+    objects: dict  # name -> PerceivedObject
+    camera: CameraModel | None
+    image_size: tuple  # (width, height)
+    masks: dict = dc.field(default_factory=dict, repr=False)  # name -> mask
+    hand_mask: np.ndarray | None = dc.field(default=None, repr=False)
+    has_depth: bool = False
+
+    def __contains__(self, name) -> bool:
+        return name in self.objects
+
+    def get(self, name):
+        return self.objects.get(name)
+
+    def names(self, kind: str | None = None) -> list:
+        return sorted(n for n, o in self.objects.items()
+                      if kind is None or o.kind == kind)
+
+    def resting_on(self, name: str) -> list:
+        """The objects whose support is `name`, sorted."""
+        return sorted(n for n, o in self.objects.items()
+                      if o.support == name)
+
+    def relations(self) -> list:
+        """(object, relation, support) triples, sorted."""
+        return sorted((n, o.relation or "unknown", o.support)
+                      for n, o in self.objects.items())
+
+    def hand_visible(self) -> bool:
+        return self.hand_mask is not None and bool(self.hand_mask.any())
+
+    def describe(self) -> str:
+        parts = []
+        for name, relation, support in self.relations():
+            if relation == "unknown":
+                parts.append(f"{name} (support unknown)")
+            else:
+                parts.append(f"{name} {relation} {support}")
+        return "; ".join(parts) if parts else "no known object in view"
+
+
+@dc.dataclass
+class PerceptionConfig:
+    """Thresholds of the scene-graph perception."""
+
+    block_size: float = BLOCK_SIZE
+    bin_outer: tuple = BIN_OUTER
+    block_colours: tuple = BLOCK_COLOURS
+    bin_colours: tuple = BIN_COLOURS
+    # Regions smaller than this fraction of the image are noise (at least
+    # 4 pixels).
+    min_area_fraction: float = 3e-5
+    # A depth footprint wider than this is a bin (m).
+    bin_min_footprint: float = 0.10
+    # Snap a depth-derived bottom height to a surface within this (m).
+    support_snap: float = 0.015
+    # A block's centre within this fraction of its supporter's half size is
+    # over it.
+    over_fraction: float = 1.0
+    # Without depth: the bonus a hypothesis gets for resting on an object
+    # under it (stacks are the common reading of such an image).
+    object_support_bonus: float = 0.05
+
+
+def _bin_size(config) -> np.ndarray:
+    return np.asarray(config.bin_outer, dtype=float)
+
+
+def _block_size(config) -> np.ndarray:
+    return np.full(3, config.block_size)
+
+
+def _valid_depth(depth) -> bool:
+    return depth is not None and bool(np.any(np.isfinite(depth)
+                                             & (depth > 0)))
+
+
+def _object_points(mask, depth, camera, erode: bool = True):
+    if erode:
+        eroded = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8))
+        if eroded.sum() >= 8:
+            mask = eroded.astype(bool)
+    vs, us = np.nonzero(mask)
+    z = depth[vs, us].astype(float)
+    good = np.isfinite(z) & (z > 0)
+    if good.sum() < 4:
+        return np.zeros((0, 3)), (us[good], vs[good])
+    points = camera.lift(us[good].astype(float), vs[good].astype(float),
+                         z[good])
+    # Drop stray points (mixed pixels at silhouettes) far from the bulk.
+    median = np.median(points, axis=0)
+    spread = np.median(np.abs(points - median), axis=0) * 1.4826 + 0.005
+    keep = np.all(np.abs(points - median) <= 4 * spread + 0.02, axis=1)
+    return points[keep], (us[good][keep], vs[good][keep])
+
+
+def _footprint(points_xy):
+    """(centre xy, (length, width), yaw) of the minimum-area rectangle."""
+    (cx, cy), (w, h), angle = cv2.minAreaRect(points_xy.astype(np.float32))
+    return np.array([cx, cy]), (max(w, h), min(w, h)), math.radians(angle)
+
+
+def _touches_border(mask) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any()
+                or mask[:, -1].any())
+
+
+def _block_area_at(camera, p_W, config) -> float:
+    corners = box_corners_W(p_W[:2], math.radians(30), p_W[2]
+                            - config.block_size / 2, _block_size(config))
+    return _full_area(camera.project(corners))
+
+
+@dc.dataclass
+class _Candidate:
+    kind: str
+    colour: str
+    mask: np.ndarray
+    points: np.ndarray | None = None  # world points, with depth
+
+
+def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
+             prior: SceneGraph | None = None,
+             config: PerceptionConfig | None = None) -> SceneGraph:
+    """The scene graph of one image (see the module docstring).
+
+    `camera` must be the camera that took `rgb` (scaled to its size);
+    without one only the 2D masks are known and every object's pose is
+    NaN. `depth` (H x W metres, NaN holes) is optional. `prior` is a scene
+    graph of the same scene from a frame with depth (e.g. the conditioning
+    frame of a video): objects that did not move keep its heights.
+    """
+    config = config or PerceptionConfig()
+    if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3
+            and rgb.shape[2] == 3 and rgb.dtype == np.uint8):
+        raise PerceptionError(f"perceive: rgb must be an HxWx3 uint8 array, "
+                              f"got {getattr(rgb, 'shape', None)}")
+    height, width = rgb.shape[:2]
+    if camera is not None:
+        camera = camera.scaled_to(width, height)
+    use_depth = _valid_depth(depth) and camera is not None
+    if use_depth and depth.shape != (height, width):
+        raise PerceptionError(f"perceive: depth is {depth.shape} but rgb is "
+                              f"{(height, width)}")
+    hsv = _hsv(rgb)
+    colours = tuple(dict.fromkeys(config.block_colours + config.bin_colours))
+    masks = colour_masks(rgb, colours, hsv=hsv)
+    hand = skin_mask(rgb, hsv=hsv)
+    # The skin mask must not eat palette pixels (orange is near skin hue).
+    for mask in masks.values():
+        hand &= ~mask
+    if hand.sum() < max(4, int(config.min_area_fraction * width * height)):
+        hand = np.zeros_like(hand)
+    min_area = max(4, int(round(config.min_area_fraction * width * height)))
+
+    candidates = []
+    for colour in colours:
+        regions = components(masks[colour], min_area)
+        by_kind = {}
+        for region in regions:
+            kind, points = _classify(region, colour, camera, depth,
+                                     use_depth, config)
+            if kind is None:
+                continue
+            by_kind.setdefault(kind, []).append((region, points))
+        for kind, found in by_kind.items():
+            # One object per kind and colour: merge the regions near the
+            # largest (an occluder may split one object), drop the rest.
+            region, points = found[0]
+            merged = region.copy()
+            merged_points = [points] if points is not None else []
+            reach = 1.5 * math.sqrt(region.sum())
+            for other, other_points in found[1:]:
+                if mask_distance(other, merged) <= reach:
+                    merged |= other
+                    if other_points is not None:
+                        merged_points.append(other_points)
+            candidates.append(_Candidate(
+                kind, colour, merged,
+                np.concatenate(merged_points) if merged_points else None))
+
+    objects = {}
+    # Bins first: they are supports.
+    for candidate in [c for c in candidates if c.kind == "bin"]:
+        found = _fit_bin(candidate, masks, hand, camera, use_depth, config)
+        if found is not None:
+            objects[found.name] = found
+            if use_depth and candidate.colour in config.block_colours:
+                inner = _block_inside_bin(candidate, found, camera, depth,
+                                          config)
+                if inner is not None and inner.name not in objects:
+                    objects[inner.name] = inner
+    block_candidates = [c for c in candidates if c.kind == "block"]
+    # Lowest first, so supports are known before what rests on them.
+    if use_depth:
+        for candidate in block_candidates:
+            candidate.top = float(np.percentile(candidate.points[:, 2], 90)) \
+                if candidate.points is not None and len(candidate.points) \
+                else math.nan
+        block_candidates.sort(key=lambda c: (math.isnan(c.top), c.top))
+        for candidate in block_candidates:
+            found = _fit_block_depth(candidate, masks, hand, camera, objects,
+                                     config)
+            if found is not None:
+                objects[found.name] = found
+    else:
+        fitted = _fit_blocks_2d(block_candidates, masks, hand, camera,
+                                objects, prior, config)
+        objects.update(fitted)
+    objects = _with_relations(objects, config)
+    object_masks = {}
+    for candidate in candidates:
+        name = f"{candidate.kind}_{candidate.colour}"
+        if name in objects:
+            object_masks[name] = candidate.mask
+    return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
+                      image_size=(width, height), masks=object_masks,
+                      hand_mask=hand, has_depth=use_depth)
+
+
+def _classify(region, colour, camera, depth, use_depth, config):
+    """(kind, world points) of a colour region, or (None, None)."""
+    kinds = [k for k, colours in (("block", config.block_colours),
+                                  ("bin", config.bin_colours))
+             if colour in colours]
+    if not kinds:
+        return None, None
+    points = None
+    if use_depth:
+        points, _ = _object_points(region, depth, camera)
+        if len(points) >= 6:
+            _, (length, _), _ = _footprint(points[:, :2])
+            kind = "bin" if length >= config.bin_min_footprint else "block"
+            return (kind if kind in kinds else None), points
+        points = None
+    if len(kinds) == 1:
+        return kinds[0], points
+    if camera is None:
+        return "block", points
+    observed = centroid(region)
+    p = camera.ray_plane(observed, config.block_size / 2)
+    if p is None:
+        return "block", points
+    area = _block_area_at(camera, p, config)
+    return ("bin" if region.sum() > 3.0 * area else "block"), points
+
+
+def _occluders_for(name, masks, hand, colour, objects_colour_kind=None):
+    occluders = {f"{c}": m for c, m in masks.items() if c != colour}
+    if hand is not None and hand.any():
+        occluders["hand"] = hand
+    return occluders
+
+
+def _name_occluders(hidden_by: dict, colour_names: dict) -> tuple:
+    names = []
+    for key in sorted(hidden_by, key=lambda k: -hidden_by[k]):
+        names.extend(colour_names.get(key, [key]))
+    return tuple(dict.fromkeys(names))
+
+
+def _fit_bin(candidate, masks, hand, camera, use_depth, config):
+    name = f"bin_{candidate.colour}"
+    size = _bin_size(config)
+    truncated = _touches_border(candidate.mask)
+    observed = centroid(candidate.mask)
+    if camera is None:
+        return PerceivedObject(name, "bin", candidate.colour,
+                               np.full(3, np.nan), math.nan, size,
+                               pixel_centroid=tuple(observed),
+                               mask_area=int(candidate.mask.sum()),
+                               truncated=truncated)
+    occluders = _occluders_for(name, masks, hand, candidate.colour)
+    xy0, yaw0 = None, None
+    from_depth = False
+    if use_depth and candidate.points is not None and len(candidate.points):
+        walls = candidate.points[candidate.points[:, 2] > 0.5 * size[2]]
+        points = walls if len(walls) >= 10 else candidate.points
+        xy0, _, yaw0 = _footprint(points[:, :2])
+        from_depth = True
+    fit = fit_box(candidate.mask, occluders, camera, size, TABLE_Z, xy0,
+                  yaw_step_deg=15.0)
+    if fit is None:
+        return None
+    return PerceivedObject(
+        name, "bin", candidate.colour,
+        np.array([fit.xy[0], fit.xy[1], TABLE_Z + size[2] / 2]), fit.yaw,
+        size, support=SUPPORT_TABLE, relation="on",
+        visible_fraction=fit.visible_fraction,
+        truncated=truncated, pixel_centroid=tuple(observed),
+        mask_area=int(candidate.mask.sum()), fit_iou=fit.iou,
+        from_depth=from_depth)
+
+
+def _block_inside_bin(candidate, bin_object, camera, depth, config):
+    """A block of the bin's own colour inside it, from the depth points
+    above the floor and between the walls."""
+    points = candidate.points
+    if points is None or not len(points):
+        return None
+    c, s = math.cos(bin_object.yaw), math.sin(bin_object.yaw)
+    local = points[:, :2] - bin_object.xy
+    x = c * local[:, 0] + s * local[:, 1]
+    y = -s * local[:, 0] + c * local[:, 1]
+    inner = bin_object.size[0] / 2 - BIN_WALL - 0.008
+    inside = (np.abs(x) < inner) & (np.abs(y) < inner) & (
+        points[:, 2] > BIN_FLOOR + 0.02)
+    if inside.sum() < 12:
+        return None
+    top = float(np.percentile(points[inside, 2], 90))
+    top_face = inside & (points[:, 2] > top - 0.01)
+    xy = np.median(points[top_face, :2], axis=0)
+    bottom = BIN_FLOOR if abs(top - config.block_size - BIN_FLOOR) \
+        < config.support_snap else top - config.block_size
+    uv = camera.project([[xy[0], xy[1], top]])[0]
+    return PerceivedObject(
+        f"block_{candidate.colour}", "block", candidate.colour,
+        np.array([xy[0], xy[1], bottom + config.block_size / 2]), 0.0,
+        _block_size(config), visible_fraction=float(inside.mean()),
+        occluded_by=(bin_object.name,), pixel_centroid=tuple(uv),
+        mask_area=int(inside.sum()), from_depth=True)
+
+
+def _support_levels(xy, objects, config, exclude=""):
+    """(bottom height, supporter name) of the surfaces that could hold a
+    block centred at xy: the table, bin floors around it, block tops under
+    it."""
+    levels = [(TABLE_Z, SUPPORT_TABLE)]
+    for name, other in objects.items():
+        if name == exclude or not np.all(np.isfinite(other.position_W)):
+            continue
+        if other.kind == "bin":
+            if _inside_bin(xy, other, margin=0.0):
+                levels.append((BIN_FLOOR, name))
+        elif other.kind == "block":
+            levels.append((other.top_z, name))
+    return levels
+
+
+def _inside_bin(xy, bin_object, margin: float = 0.0) -> bool:
+    c, s = math.cos(bin_object.yaw), math.sin(bin_object.yaw)
+    d = np.asarray(xy) - bin_object.xy
+    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    half = bin_object.size[0] / 2 - BIN_WALL + margin
+    return abs(x) < half and abs(y) < half
+
+
+def _fit_block_depth(candidate, masks, hand, camera, objects, config):
+    name = f"block_{candidate.colour}"
+    size = _block_size(config)
+    observed = centroid(candidate.mask)
+    occluders = _occluders_for(name, masks, hand, candidate.colour)
+    top = getattr(candidate, "top", math.nan)
+    if math.isnan(top):
+        return _fit_blocks_2d([candidate], masks, hand, camera, objects,
+                              None, config).get(name)
+    bottom = top - config.block_size
+    # The block's xy at its measured height, then the surfaces under it.
+    first = fit_box(candidate.mask, occluders, camera, size, bottom)
+    if first is None:
+        return None
+    levels = [(z, n) for z, n in _support_levels(first.xy, objects, config,
+                                                 exclude=name)
+              if abs(z - bottom) <= config.support_snap]
+    if levels:
+        bottom = min(levels, key=lambda level: abs(level[0] - bottom))[0]
+        fit = fit_box(candidate.mask, occluders, camera, size, bottom,
+                      first.xy)
+    else:
+        fit = first
+    return _block_object(candidate, fit, bottom, size, config, masks,
+                         from_depth=True)
+
+
+def _block_object(candidate, fit, bottom, size, config, masks, *,
+                  from_depth):
+    colour_names = {c: [f"block_{c}"] + ([f"bin_{c}"] if c in
+                                         config.bin_colours else [])
+                    for c in masks}
+    return PerceivedObject(
+        f"block_{candidate.colour}", "block", candidate.colour,
+        np.array([fit.xy[0], fit.xy[1], bottom + config.block_size / 2]),
+        fit.yaw, size, visible_fraction=fit.visible_fraction,
+        occluded_by=_name_occluders(fit.hidden_by, colour_names),
+        truncated=_touches_border(candidate.mask),
+        pixel_centroid=tuple(centroid(candidate.mask)),
+        mask_area=int(candidate.mask.sum()), fit_iou=fit.iou,
+        from_depth=from_depth)
+
+
+def _prior_still(candidate, prior: SceneGraph | None, camera, masks, hand,
+                 config):
+    """The prior object this candidate is, if it has not moved."""
+    if prior is None:
+        return None
+    known = prior.get(f"{candidate.kind}_{candidate.colour}")
+    if known is None or not np.all(np.isfinite(known.position_W)):
+        return None
+    occluders = _occluders_for(known.name, masks, hand, candidate.colour)
+    fit = fit_box(candidate.mask, occluders, camera, known.size,
+                  known.bottom_z, known.xy)
+    if fit is None or np.linalg.norm(fit.xy - known.xy) > 0.01:
+        return None
+    return fit, known
+
+
+def _fit_blocks_2d(block_candidates, masks, hand, camera, objects, prior,
+                   config):
+    """Block poses without depth: every support hypothesis is fitted and the
+    best supported one is kept (see the module docstring)."""
+    size = _block_size(config)
+    results = {}
+    if camera is None:
+        for candidate in block_candidates:
+            name = f"block_{candidate.colour}"
+            results[name] = PerceivedObject(
+                name, "block", candidate.colour, np.full(3, np.nan),
+                math.nan, size, pixel_centroid=tuple(centroid(
+                    candidate.mask)), mask_area=int(candidate.mask.sum()),
+                truncated=_touches_border(candidate.mask))
+        return results
+    pending = []
+    for candidate in block_candidates:
+        still = _prior_still(candidate, prior, camera, masks, hand, config)
+        if still is not None:
+            fit, known = still
+            results[known.name] = _block_object(
+                candidate, fit, known.bottom_z, size, config, masks,
+                from_depth=False)
+        else:
+            pending.append(candidate)
+    # Lowest in the world first: approximate by the image (lower rows are
+    # nearer or lower); repeat so that a block's supporter is known.
+    pending.sort(key=lambda c: -centroid(c.mask)[1])
+    for _ in range(2):
+        for candidate in pending:
+            name = f"block_{candidate.colour}"
+            occluders = _occluders_for(name, masks, hand, candidate.colour)
+            known = dict(objects)
+            known.update({n: o for n, o in results.items() if n != name})
+            best = None
+            heights = {round(TABLE_Z, 4): SUPPORT_TABLE}
+            for other_name, other in known.items():
+                if not np.all(np.isfinite(other.position_W)):
+                    continue
+                if other.kind == "bin":
+                    heights.setdefault(round(BIN_FLOOR, 4), other_name)
+                else:
+                    heights.setdefault(round(other.top_z, 4), other_name)
+            for bottom in sorted(heights):
+                fit = fit_box(candidate.mask, occluders, camera, size,
+                              bottom)
+                if fit is None:
+                    continue
+                supporters = [n for z, n in _support_levels(
+                    fit.xy, known, config, exclude=name)
+                    if abs(z - bottom) < 1e-3 and _over(fit.xy, n, known,
+                                                        config)]
+                if not supporters:
+                    continue
+                score = fit.iou + (config.object_support_bonus
+                                   if supporters[0] != SUPPORT_TABLE else 0)
+                if best is None or score > best[0]:
+                    best = (score, fit, bottom)
+            if best is None:
+                fit = fit_box(candidate.mask, occluders, camera, size,
+                              TABLE_Z)
+                if fit is None:
+                    continue
+                best = (fit.iou, fit, TABLE_Z)
+            _, fit, bottom = best
+            results[name] = _block_object(candidate, fit, bottom, size,
+                                          config, masks, from_depth=False)
+    return results
+
+
+def _over(xy, supporter: str, objects: dict, config) -> bool:
+    if supporter == SUPPORT_TABLE:
+        return True
+    other = objects.get(supporter)
+    if other is None:
+        return False
+    if other.kind == "bin":
+        return _inside_bin(xy, other)
+    c, s = math.cos(other.yaw), math.sin(other.yaw)
+    d = np.asarray(xy) - other.xy
+    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    half = other.size[0] / 2 * config.over_fraction
+    return abs(x) < half and abs(y) < half
+
+
+def _with_relations(objects: dict, config) -> dict:
+    """Support and relation of every object from the fitted boxes."""
+    result = {}
+    for name, obj in objects.items():
+        if obj.kind == "bin" or not np.all(np.isfinite(obj.position_W)):
+            result[name] = obj
+            continue
+        support, relation = SUPPORT_UNKNOWN, ""
+        bottom = obj.bottom_z
+        candidates = []
+        for z, other in _support_levels(obj.xy, objects, config,
+                                        exclude=name):
+            if abs(z - bottom) <= config.support_snap and _over(
+                    obj.xy, other, objects, config):
+                candidates.append((abs(z - bottom), other))
+        if candidates:
+            support = min(candidates)[1]
+            relation = "in" if support in objects and \
+                objects[support].kind == "bin" else "on"
+        result[name] = dc.replace(obj, support=support, relation=relation)
+    return result
+
+
+def perceive_image(image, camera: CameraModel | None = None, *,
+                   prior: SceneGraph | None = None,
+                   config: PerceptionConfig | None = None) -> SceneGraph:
+    """`perceive` of an Observation (its own camera and depth) or of an RGB
+    array seen by `camera`."""
+    if isinstance(image, Observation):
+        return perceive(image.rgb, CameraModel.from_observation(image),
+                        image.depth, prior=prior, config=config)
+    return perceive(image, camera, None, prior=prior, config=config)
