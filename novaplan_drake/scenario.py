@@ -13,6 +13,7 @@ import dataclasses as dc
 import math
 import typing
 
+from pydrake.common.schema import Transform
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.lcm import DrakeLcmParams
 from pydrake.multibody.parsing import ModelDirective
@@ -119,6 +120,124 @@ class CameraDriver:
         default_factory=DepthNoiseConfig)
 
 
+@dc.dataclass
+class WorkspaceBox:
+    """An axis-aligned box in the world that the TCP must stay inside."""
+
+    # The lower and upper corners, m. The defaults bound the FR3's reach
+    # (855 mm) and keep the TCP 5 mm above the surface the base stands on.
+    lower: list[float] = dc.field(default_factory=lambda: [-0.9, -0.9, 0.005])
+    upper: list[float] = dc.field(default_factory=lambda: [0.9, 0.9, 1.3])
+
+
+@dc.dataclass
+class SafetyConfig:
+    """The command filter and watchdog before the station (safety.py).
+
+    They run in simulation and on hardware alike, so a scenario that is
+    refused on the real robot is refused in simulation first.
+    """
+
+    # False bypasses the filters (simulation only: hardware refuses it).
+    enabled: bool = True
+    # The period of the filters' checks, s (FCI's 1 kHz).
+    period: float = 0.001
+    # Commanded positions must stay this far inside the joint limits, rad.
+    joint_position_margin: float = 0.005
+    # The fraction of the joint velocity limits a command may use (for its
+    # velocity and for the step from the last safe command).
+    joint_velocity_fraction: float = 1.0
+    # A command (or a hold) this far from the measured position (rad, any
+    # joint) is refused; the hold then moves to the measured position.
+    max_position_deviation: float = 0.2
+    # FR3 Cartesian limits of the TCP (hardware.md section 2).
+    max_tcp_translational_speed: float = 3.0  # m/s
+    max_tcp_rotational_speed: float = 2.5  # rad/s
+    # FR3 torque rate limit, N m / s (hardware.md section 2).
+    max_torque_rate: float = 1000.0
+    # The TCP must stay inside this box.
+    workspace: WorkspaceBox = dc.field(default_factory=WorkspaceBox)
+    # Hold position when the upstream's heartbeat has not advanced for
+    # this long, s.
+    watchdog_timeout: float = 0.05
+
+
+@dc.dataclass
+class FrankaLcmArm:
+    """The FR3 over LCM, through RobotLocomotion/drake-franka-driver.
+
+    Gravity is compensated exactly once: FCI adds gravity to every torque
+    command, so in torque mode the stack's controller leaves it out, unless
+    the driver runs with --remove_gravity_compensation (it then subtracts
+    its own estimate first, and the controller must add it). See
+    hardware_station.controller_compensates_gravity.
+    """
+
+    # The driver's --control_mode: "torque" (this diagram's impedance
+    # controller computes the torque) or "position" (FCI's joint impedance
+    # tracks the commanded positions).
+    control_mode: str = "torque"
+    # Whether the driver runs with --remove_gravity_compensation.
+    driver_removes_gravity: bool = False
+    # The bus (a key of lcm_buses) and the driver's default channels.
+    lcm_bus: str = "default"
+    command_channel: str = "PANDA_COMMAND"
+    status_channel: str = "PANDA_STATUS"
+    # The command period, s (FCI runs at 1 kHz).
+    command_period: float = 0.001
+    # Wall-clock seconds to wait for the first status at initialization
+    # (0: do not wait; the loopback tests start both ends together).
+    status_wait_timeout: float = 10.0
+    # No command is sent while the newest status is older than this (s of
+    # diagram time): the driver's --expire_sec then takes over.
+    max_status_age: float = 0.05
+
+
+@dc.dataclass
+class LcmGripper:
+    """The gripper over LCM, with Drake's lcmt_schunk_wsg_command/status.
+
+    The messages carry the opening between the pads in mm and the grip
+    force in N; lcm_gripper.py says what the Robotiq-side bridge must do.
+    """
+
+    lcm_bus: str = "default"
+    command_channel: str = "ROBOTIQ_2F85_COMMAND"
+    status_channel: str = "ROBOTIQ_2F85_STATUS"
+    # The command and status period, s.
+    period: float = 0.02
+    # Wall-clock seconds to wait for the first status at initialization.
+    status_wait_timeout: float = 0.0
+
+
+@dc.dataclass
+class LcmCamera:
+    """A camera whose aligned RGB-D frames arrive as lcmt_image_array.
+
+    The intrinsics are those of the same camera in the scenario's `cameras`
+    (its CameraConfig); the images must have that size.
+    """
+
+    lcm_bus: str = "default"
+    # Empty means Drake's DRAKE_RGBD_CAMERA_IMAGES_<camera name>.
+    channel: str = ""
+    # The hand-eye calibration: the pose of the colour camera's optical
+    # frame C (+z forward, +x right, +y down) in the world W (the FR3 base).
+    X_WC: Transform = dc.field(default_factory=Transform)
+    # Wall-clock seconds to wait for the first frame at initialization.
+    wait_timeout: float = 0.0
+
+
+@dc.dataclass
+class HardwareInterface:
+    """How the hardware station reaches the robot (scenario.hardware)."""
+
+    arm: FrankaLcmArm = dc.field(default_factory=FrankaLcmArm)
+    gripper: LcmGripper = dc.field(default_factory=LcmGripper)
+    # Keyed by the names of the scenario's cameras.
+    cameras: dict[str, LcmCamera] = dc.field(default_factory=dict)
+
+
 def _default_plant_config():
     # SAP is required for the gripper's coupler constraint and implicit PD.
     return MultibodyPlantConfig(time_step=0.001,
@@ -196,6 +315,17 @@ class Scenario:
 
     # Which implementation serves each model role (video, perception, ...).
     backends: BackendsConfig = dc.field(default_factory=BackendsConfig)
+
+    # True builds the hardware station (LCM to the real FR3, gripper and
+    # cameras) instead of the simulated one; the port names are the same.
+    hardware: bool = False
+
+    # The LCM channels and calibration the hardware station uses.
+    hardware_interface: HardwareInterface = dc.field(
+        default_factory=HardwareInterface)
+
+    # The command filter and watchdog (both modes).
+    safety: SafetyConfig = dc.field(default_factory=SafetyConfig)
 
 
 class ScenarioError(ValueError):

@@ -191,7 +191,7 @@ def hand_body_poses(bodies: HandBodies, X_WH: RigidTransform,
     # The forearm leaves the wrist backwards and upwards (away from the
     # palm side), as an arm reaching over a table does.
     R_WH = X_WH.rotation().matrix()
-    direction = _unit(R_WH @ np.array([-0.85, 0.0, -0.52]))
+    direction = _unit(R_WH @ np.array([-0.55, 0.0, -0.83]))
     p_start = X_WH.translation() + 0.01 * direction
     poses[bodies.forearm] = segment_pose(
         p_start, p_start + FOREARM_LENGTH * direction)

@@ -335,16 +335,17 @@ def _grasp_frame(obj: SceneObject, generator, X_WCamera: RigidTransform):
     """A top-down pinch grasp: hand frame axes and the contact geometry.
 
     The fingers point along one of the object's horizontal face normals,
-    chosen among those pointing toward the camera, so the forearm reaches
-    in from behind the object rather than hiding it, with a seeded choice.
+    chosen among those across the camera's line of sight, so thumb and
+    fingers hold the side faces and the face the camera sees stays in view
+    (the point tracker needs it), with a seeded choice of side.
     """
     R_WO = obj.X_WO.rotation().matrix()
     normals = [R_WO[:, 0], -R_WO[:, 0], R_WO[:, 1], -R_WO[:, 1]]
     view = obj.center_W() - X_WCamera.translation()
     view[2] = 0
-    scores = [-float(np.dot(_unit(n), _unit(view))) for n in normals]
+    scores = [-abs(float(np.dot(_unit(n), _unit(view)))) for n in normals]
     order = np.argsort(scores)[::-1]
-    choice = order[0] if generator.random() < 0.7 else order[1]
+    choice = order[0] if generator.random() < 0.5 else order[1]
     x_H = _unit(np.append(normals[choice][:2], 0.0))
     z_H = np.array([0.0, 0.0, -1.0])
     y_H = np.cross(z_H, x_H)

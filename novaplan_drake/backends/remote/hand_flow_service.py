@@ -229,6 +229,9 @@ class RemoteHandPoseEstimator:
                 intrinsics: CameraIntrinsics | None = None
                 ) -> HandFlowPrediction:
         """One /predict call: the hand track and all mesh records."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         media.require_rgb_video(frames)
         num_frames, height, width = frames.shape[:3]
         if intrinsics is not None and (intrinsics.width,
@@ -268,6 +271,9 @@ class RemoteHandPoseEstimator:
                             intrinsics: CameraIntrinsics | None = None
                             ) -> HandTrack:
         """HandPoseEstimator: see the module notes."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         return self.predict(frames, intrinsics=intrinsics).track
 
     def _parse_record(self, record, index: int, num_frames: int,

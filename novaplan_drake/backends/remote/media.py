@@ -37,6 +37,11 @@ def _require_rgb_image(image: np.ndarray, name: str) -> None:
             f"{getattr(image, 'dtype', type(image).__name__)}")
 
 
+def video_frames(frames):
+    """The frames of a GeneratedVideo, or `frames` unchanged."""
+    return getattr(frames, "frames", frames)
+
+
 def require_rgb_video(frames: np.ndarray, name: str = "frames") -> None:
     """Raises ValueError naming `name` unless frames is T x H x W x 3
     uint8 with T >= 1."""

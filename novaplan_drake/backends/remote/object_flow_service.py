@@ -460,6 +460,9 @@ class RemoteObjectFlowClient:
                         ) -> ObjectFlowServiceResult:
         """The depth job (unless `depth` is given) and the flow job of one
         video, as NovaPlan runs them (interop 3.5)."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         media.require_rgb_video(frames)
         if not isinstance(conditioning_observation, Observation):
             raise ValueError(
@@ -577,6 +580,9 @@ class RemoteObjectFlowClient:
                        ) -> DepthResult:
         """DepthEstimator: metric depth calibrated on the conditioning
         frame, at the tracker's inference resolution."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         media.require_rgb_video(frames)
         if not isinstance(conditioning_observation, Observation):
             raise ValueError(
@@ -593,6 +599,9 @@ class RemoteObjectFlowClient:
                 conditioning_observation: Observation | None = None
                 ) -> SegmentationResult:
         """Segmenter: SAM3's mask of `prompt` at the video's resolution."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         if conditioning_observation is None:
             raise ValueError(
                 "conditioning_observation is required: the object-flow "
@@ -608,6 +617,9 @@ class RemoteObjectFlowClient:
                         query_frame_index: int = 0) -> Track3DResult:
         """PointTracker3D: TAPIP3D tracks of points the service samples on
         the SAM3 mask of `object_prompt`."""
+        # A GeneratedVideo is accepted as its frames (the embedded
+        # backends read its hidden channels; a service reads pixels).
+        frames = media.video_frames(frames)
         if query_points_px is not None:
             raise ValueError(
                 "query_points_px must be None: the object-flow service "

@@ -617,17 +617,18 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
         by_kind = {}
         for region in regions:
             kind, points = _classify(region, colour, camera, depth,
-                                     use_depth, config)
+                                     use_depth, config, prior)
             if kind is None:
                 continue
             by_kind.setdefault(kind, []).append((region, points))
         for kind, found in by_kind.items():
-            # One object per kind and colour: merge the regions near the
-            # largest (an occluder may split one object), drop the rest.
+            # One object per kind and colour: the largest region, with the
+            # fragments an occluder split off it (those within half its
+            # size); other regions of the colour are left unexplained.
             region, points = found[0]
             merged = region.copy()
             merged_points = [points] if points is not None else []
-            reach = 1.5 * math.sqrt(region.sum())
+            reach = 0.5 * math.sqrt(region.sum()) + 2.0
             for other, other_points in found[1:]:
                 if mask_distance(other, merged) <= reach:
                     merged |= other
@@ -665,18 +666,21 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
         fitted = _fit_blocks_2d(block_candidates, masks, hand, camera,
                                 objects, prior, config)
         objects.update(fitted)
-    objects = _with_relations(objects, config)
     object_masks = {}
     for candidate in candidates:
         name = f"{candidate.kind}_{candidate.colour}"
         if name in objects:
             object_masks[name] = candidate.mask
+    if camera is not None:
+        objects = _refine_by_depth_order(objects, object_masks, hand, camera)
+    objects = _with_relations(objects, config)
     return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
                       image_size=(width, height), masks=object_masks,
                       hand_mask=hand, has_depth=use_depth)
 
 
-def _classify(region, colour, camera, depth, use_depth, config):
+def _classify(region, colour, camera, depth, use_depth, config,
+              prior=None):
     """(kind, world points) of a colour region, or (None, None)."""
     kinds = [k for k, colours in (("block", config.block_colours),
                                   ("bin", config.bin_colours))
@@ -688,7 +692,12 @@ def _classify(region, colour, camera, depth, use_depth, config):
         points, _ = _object_points(region, depth, camera)
         if len(points) >= 6:
             _, (length, _), _ = _footprint(points[:, :2])
-            kind = "bin" if length >= config.bin_min_footprint else "block"
+            # A bin cut by the image border shows only part of its
+            # footprint, still wider than a block's diagonal.
+            wide = length >= config.bin_min_footprint or (
+                _touches_border(region)
+                and length >= 1.45 * config.block_size)
+            kind = "bin" if wide else "block"
             return (kind if kind in kinds else None), points
         points = None
     if len(kinds) == 1:
@@ -696,6 +705,14 @@ def _classify(region, colour, camera, depth, use_depth, config):
     if camera is None:
         return "block", points
     observed = centroid(region)
+    if prior is not None:
+        # Both kinds exist in this colour: the one the prior saw nearer.
+        known = [(np.linalg.norm(np.asarray(o.pixel_centroid) - observed), k)
+                 for k in kinds
+                 for o in [prior.get(f"{k}_{colour}")]
+                 if o is not None and np.all(np.isfinite(o.pixel_centroid))]
+        if known and prior.image_size == region.shape[::-1]:
+            return min(known)[1], points
     p = camera.ray_plane(observed, config.block_size / 2)
     if p is None:
         return "block", points
@@ -945,6 +962,75 @@ def _over(xy, supporter: str, objects: dict, config) -> bool:
     x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
     half = other.size[0] / 2 * config.over_fraction
     return abs(x) < half and abs(y) < half
+
+
+def _bin_front_region(bin_object, camera, shape) -> np.ndarray:
+    """The pixels of a bin's walls that face the camera: the part of a bin
+    that can hide what is inside or behind it."""
+    region = np.zeros(shape, np.uint8)
+    outer = bin_object.size
+    c, s = math.cos(bin_object.yaw), math.sin(bin_object.yaw)
+    axes = [np.array([c, s]), np.array([-s, c])]
+    to_camera = camera.position_W[:2] - bin_object.xy
+    for axis_index in range(2):
+        for sign in (-1.0, 1.0):
+            normal = sign * axes[axis_index]
+            if float(normal @ to_camera) <= 0:
+                continue
+            centre = bin_object.xy + normal * (outer[axis_index] - BIN_WALL) / 2
+            size = [BIN_WALL, outer[1 - axis_index], outer[2]] \
+                if axis_index == 0 else [outer[0], BIN_WALL, outer[2]]
+            corners = box_corners_W(centre, bin_object.yaw, TABLE_Z, size)
+            uv = camera.project(corners)
+            if not np.all(np.isfinite(uv)):
+                continue
+            hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+            cv2.fillConvexPoly(region, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return region.astype(bool)
+
+
+def _camera_distance(obj, camera) -> float:
+    return float(np.linalg.norm(obj.position_W - camera.position_W))
+
+
+def _refine_by_depth_order(objects: dict, masks: dict, hand, camera) -> dict:
+    """Refits every object with only what is in front of it as occluders:
+    blocks nearer the camera, the camera-facing walls of bins, the hand."""
+    placed = {n: o for n, o in objects.items()
+              if n in masks and np.all(np.isfinite(o.position_W))}
+    fronts = {n: masks[n] & _bin_front_region(o, camera, masks[n].shape)
+              for n, o in placed.items() if o.kind == "bin"}
+    result = dict(objects)
+    for name, obj in placed.items():
+        distance = _camera_distance(obj, camera)
+        occluders = {}
+        for other_name, other in placed.items():
+            if other_name == name:
+                continue
+            other_distance = _camera_distance(other, camera)
+            if other.kind == "bin":
+                if obj.kind == "block" and _inside_bin(obj.xy, other,
+                                                       margin=0.01):
+                    occluders[other_name] = fronts[other_name]
+                elif other_distance < distance:
+                    occluders[other_name] = masks[other_name]
+            elif other_distance < distance + (0.04 if obj.kind == "bin"
+                                              else 0.0):
+                occluders[other_name] = masks[other_name]
+        if hand is not None and hand.any():
+            occluders["hand"] = hand
+        fit = fit_box(masks[name], occluders, camera, obj.size, obj.bottom_z,
+                      obj.xy)
+        if fit is None:
+            continue
+        result[name] = dc.replace(
+            obj, position_W=np.array([fit.xy[0], fit.xy[1],
+                                      obj.position_W[2]]),
+            yaw=fit.yaw, visible_fraction=fit.visible_fraction,
+            occluded_by=tuple(sorted(fit.hidden_by,
+                                     key=lambda k: -fit.hidden_by[k])),
+            fit_iou=fit.iou)
+    return result
 
 
 def _with_relations(objects: dict, config) -> dict:
