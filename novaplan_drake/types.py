@@ -64,10 +64,15 @@ class CameraIntrinsics(_Immutable):
                          [0.0, 0.0, 1.0]])
 
     def scaled_to(self, width: int, height: int) -> "CameraIntrinsics":
-        """The same camera at another resolution (same field of view)."""
+        """The same camera at another resolution (same field of view).
+
+        Pixel centres map as (c + 0.5) s - 0.5, so the principal point stays
+        on the same ray.
+        """
         sx, sy = width / self.width, height / self.height
         return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy,
-                                self.cx * sx, self.cy * sy)
+                                (self.cx + 0.5) * sx - 0.5,
+                                (self.cy + 0.5) * sy - 0.5)
 
 
 @dc.dataclass(frozen=True)

@@ -239,6 +239,29 @@ class TestRendering(TwinFixture):
             generator.generate(self.observation, push,
                                last_frame=np.zeros_like(video.frames[-1]))
 
+    def test_imagining_from_an_imagined_frame(self):
+        """From its own final frame the twin starts in the imagined state."""
+        from novaplan_drake.planner import imagined_observation
+        generator = self.make()
+        (first,) = generator.generate(self.observation, self.action, seed=4)
+        state = imagined_observation(self.observation, first.frames[-1])
+        lift = Action("pick up the blue block", "block_blue", verb="lift")
+        (second,) = generator.generate(state, lift, seed=5)
+
+        def centroid(video, frame):
+            names = video.hidden[hidden.LABEL_NAMES]
+            ids = [i for i, n in names.items() if n == "block_red"]
+            v, u = np.nonzero(np.isin(video.hidden[hidden.LABELS][frame],
+                                      ids))
+            return np.array([u.mean(), v.mean()])
+
+        # (The first video's last frame may still show the retreating hand
+        # over part of the block, which shifts its centroid a little.)
+        np.testing.assert_allclose(centroid(second, 0), centroid(first, -1),
+                                   atol=4.0)
+        self.assertGreater(np.linalg.norm(centroid(second, 0)
+                                          - centroid(first, 0)), 5.0)
+
     def test_observation_is_required(self):
         """A bare image is refused: the twin needs the camera pose."""
         with self.assertRaisesRegex(TypeError, "Observation"):

@@ -705,6 +705,10 @@ class TwinScene:
         return rgb, depth, labels
 
 
+def _frame_key(frame: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(frame)).hexdigest()
+
+
 def _scene_key(intrinsics: CameraIntrinsics, X_WC: RigidTransform):
     return (intrinsics, tuple(np.round(X_WC.GetAsMatrix34().ravel(), 9)))
 
@@ -755,6 +759,9 @@ class TwinVideoGenerator:
                                                       config.height)
         scene = self._scene(intrinsics, first_frame.X_WC)
         snapshot = self._snapshot_source()
+        # Imagining from one of its own final frames (a planner's beam
+        # search looks ahead this way): start from the state it imagined.
+        overrides = self._memory.get(_frame_key(first_frame.rgb), {})
         goal_override = None
         if last_frame is not None:
             goal_override = self._goal_from_last_frame(scene, snapshot,
@@ -766,7 +773,8 @@ class TwinVideoGenerator:
             start = time.perf_counter()
             video = self._render_rollout(
                 scene, snapshot, action, prompt or action.text, rollout_seed,
-                goal_override, contact_finger, first_frame, last_frame)
+                goal_override, contact_finger, first_frame, last_frame,
+                overrides)
             video.metadata["seconds"] = time.perf_counter() - start
             videos.append(video)
         return videos
@@ -802,8 +810,7 @@ class TwinVideoGenerator:
                                         track_object=object_name))
 
     def _goal_from_last_frame(self, scene, snapshot, action, last_frame):
-        key = hashlib.sha1(np.ascontiguousarray(last_frame)).hexdigest()
-        remembered = self._memory.get(key)
+        remembered = self._memory.get(_frame_key(last_frame))
         if remembered is not None and action.track_object in remembered:
             return remembered[action.track_object]
         # An image this model did not make: find the object's pixels by its
@@ -816,19 +823,21 @@ class TwinVideoGenerator:
 
     def _render_rollout(self, scene, snapshot, action, prompt, seed,
                         goal_override, contact_finger, first_frame,
-                        last_frame):
+                        last_frame, overrides=None):
         scene.pose_snapshot(snapshot)
+        for name, X_WO in (overrides or {}).items():
+            scene.set_object_pose(name, X_WO)
         generator = np.random.default_rng(seed)
         plan = plan_rollout(action, scene.objects(), first_frame.X_WC,
                             self._config, generator,
                             goal_override=goal_override,
                             contact_finger=contact_finger)
         video = self._render_plan(scene, plan, prompt, seed, first_frame,
-                                  last_frame, action)
+                                  last_frame, action, overrides)
         return video
 
     def _render_plan(self, scene: TwinScene, plan: RolloutPlan, prompt,
-                     seed, first_frame, last_frame, action):
+                     seed, first_frame, last_frame, action, overrides=None):
         config = self._config
         T = len(plan.X_WO)
         width, height = scene.intrinsics.width, scene.intrinsics.height
@@ -888,7 +897,7 @@ class TwinVideoGenerator:
                       "moved_object": plan.moved_object,
                       "track_object": action.track_object,
                       "contact_finger": plan.contact_finger})
-        self._remember(frames[-1], plan)
+        self._remember(frames[-1], plan, overrides)
         return video
 
     def _keypoint_visibility(self, p_C, px, depth_image):
@@ -905,9 +914,9 @@ class TwinVideoGenerator:
                 rendered > p_C[i, 2] - 0.02)
         return result
 
-    def _remember(self, last_frame, plan: RolloutPlan):
-        key = hashlib.sha1(np.ascontiguousarray(last_frame)).hexdigest()
-        self._memory[key] = {plan.moved_object: plan.X_WO[-1]}
+    def _remember(self, last_frame, plan: RolloutPlan, overrides=None):
+        self._memory[_frame_key(last_frame)] = {
+            **(overrides or {}), plan.moved_object: plan.X_WO[-1]}
         while len(self._memory) > self._config.memory_size:
             self._memory.popitem(last=False)
 

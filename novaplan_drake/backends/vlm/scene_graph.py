@@ -49,6 +49,7 @@ floor between the walls).
 """
 
 import dataclasses as dc
+import functools
 import math
 
 import cv2
@@ -112,11 +113,17 @@ class CameraModel:
     def position_W(self) -> np.ndarray:
         return np.asarray(self.X_WC.translation())
 
+    @functools.cached_property
+    def _R_CW_p_CW(self):
+        X_CW = self.X_WC.inverse()
+        return X_CW.rotation().matrix().T.copy(), np.asarray(
+            X_CW.translation()).copy()
+
     def project(self, p_W) -> np.ndarray:
         """Pixels (N x 2) of world points (N x 3); NaN behind the camera."""
         p_W = np.atleast_2d(np.asarray(p_W, dtype=float))
-        X_CW = self.X_WC.inverse()
-        p_C = p_W @ X_CW.rotation().matrix().T + X_CW.translation()
+        R_T, p_CW = self._R_CW_p_CW
+        p_C = p_W @ R_T + p_CW
         k = self.intrinsics
         with np.errstate(divide="ignore", invalid="ignore"):
             u = k.fx * p_C[:, 0] / p_C[:, 2] + k.cx
@@ -255,11 +262,18 @@ class BoxFit:
     hidden_by: dict  # occluder name -> fraction of the silhouette hidden
 
 
-_SUPERSAMPLE = 4
+# Silhouettes are drawn in a window supersampled to about this many pixels
+# (at most 4x), so that sub-pixel shifts change their centroid smoothly.
+_WINDOW_PIXELS = 40000
+_MAX_SUPERSAMPLE = 4
 
 
 class _Crop:
-    """A supersampled window around a mask, where silhouettes are drawn."""
+    """A supersampled window around a mask, where silhouettes are drawn.
+
+    Masks in the window are uint8 0/1 images so that OpenCV does the
+    counting and the moments.
+    """
 
     def __init__(self, mask, occluders: dict, margin_px: float):
         vs, us = np.nonzero(mask)
@@ -270,36 +284,51 @@ class _Crop:
         self.v0 = max(0, int(vs.min()) - margin)
         u1 = min(width, int(us.max()) + margin + 1)
         v1 = min(height, int(vs.max()) + margin + 1)
-        self.shape = ((v1 - self.v0) * _SUPERSAMPLE,
-                      (u1 - self.u0) * _SUPERSAMPLE)
-        self.mask = self._up(mask[self.v0:v1, self.u0:u1])
+        area = (u1 - self.u0) * (v1 - self.v0)
+        self.k = int(np.clip(math.floor(math.sqrt(_WINDOW_PIXELS / area)),
+                             1, _MAX_SUPERSAMPLE))
+        self.shape = ((v1 - self.v0) * self.k, (u1 - self.u0) * self.k)
+        window = (slice(self.v0, v1), slice(self.u0, u1))
+        self.mask = self._up(mask[window])
         self.observed_area = float(mask.sum())
-        self.observed_centroid = centroid(mask)
-        self.occluders = {name: self._up(m[self.v0:v1, self.u0:u1])
+        self.occluders = {name: self._up(m[window])
                           for name, m in occluders.items()
-                          if m[self.v0:v1, self.u0:u1].any()}
-        self.any_occluder = np.zeros(self.shape, bool)
+                          if m[window].any()}
+        any_occluder = np.zeros(self.shape, np.uint8)
         for m in self.occluders.values():
-            self.any_occluder |= m
-        grid_v, grid_u = np.mgrid[0:self.shape[0], 0:self.shape[1]]
-        self.u_of = self.u0 + (grid_u + 0.5) / _SUPERSAMPLE - 0.5
-        self.v_of = self.v0 + (grid_v + 0.5) / _SUPERSAMPLE - 0.5
+            any_occluder |= m
+        self.free = (1 - any_occluder).astype(np.uint8)
 
-    @staticmethod
-    def _up(m):
-        return np.repeat(np.repeat(m, _SUPERSAMPLE, 0), _SUPERSAMPLE, 1)
+    def _up(self, m):
+        m = m.astype(np.uint8)
+        if self.k == 1:
+            return np.ascontiguousarray(m)
+        return np.ascontiguousarray(np.repeat(np.repeat(m, self.k, 0),
+                                              self.k, 1))
+
+    def centroid_of(self, region: np.ndarray):
+        """Image coordinates of a window region's centroid (None if
+        empty)."""
+        moments = cv2.moments(region, binaryImage=True)
+        if moments["m00"] <= 0:
+            return None
+        k = self.k
+        return np.array([self.u0 + (moments["m10"] / moments["m00"] + 0.5)
+                         / k - 0.5,
+                         self.v0 + (moments["m01"] / moments["m00"] + 0.5)
+                         / k - 0.5])
 
     def silhouette(self, uv: np.ndarray) -> np.ndarray:
         """The convex silhouette of projected points, in the window."""
         out = np.zeros(self.shape, np.uint8)
         if not np.all(np.isfinite(uv)):
-            return out.astype(bool)
+            return out
         local = np.empty_like(uv)
-        local[:, 0] = (uv[:, 0] - self.u0 + 0.5) * _SUPERSAMPLE - 0.5
-        local[:, 1] = (uv[:, 1] - self.v0 + 0.5) * _SUPERSAMPLE - 0.5
+        local[:, 0] = (uv[:, 0] - self.u0 + 0.5) * self.k - 0.5
+        local[:, 1] = (uv[:, 1] - self.v0 + 0.5) * self.k - 0.5
         hull = cv2.convexHull(np.round(local * 16).astype(np.int32))
         cv2.fillConvexPoly(out, hull, 1, lineType=cv2.LINE_8, shift=4)
-        return out.astype(bool)
+        return out
 
 
 def _full_area(uv: np.ndarray) -> float:
@@ -334,11 +363,10 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
         uv = camera.project(box_corners_W(xy, yaw, bottom_z, size))
         return uv, crop.silhouette(uv)
 
+    free = crop.free
+
     def visible_centroid(silhouette):
-        visible = silhouette & ~crop.any_occluder
-        if not visible.any():
-            return None
-        return np.array([crop.u_of[visible].mean(), crop.v_of[visible].mean()])
+        return crop.centroid_of(cv2.bitwise_and(silhouette, free))
 
     def refine(xy, yaw):
         xy = np.array(xy, dtype=float)
@@ -348,15 +376,11 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
             predicted = visible_centroid(silhouette)
             if predicted is None:
                 return xy
-            jacobian = np.zeros((2, 2))
-            for axis in range(2):
-                shifted = xy.copy()
-                shifted[axis] += step
-                c = camera.project([[shifted[0], shifted[1],
-                                     bottom_z + size[2] / 2]])[0]
-                c0 = camera.project([[xy[0], xy[1],
-                                      bottom_z + size[2] / 2]])[0]
-                jacobian[:, axis] = (c - c0) / step
+            z = bottom_z + size[2] / 2
+            c0, cx, cy = camera.project([[xy[0], xy[1], z],
+                                         [xy[0] + step, xy[1], z],
+                                         [xy[0], xy[1] + step, z]])
+            jacobian = np.column_stack([(cx - c0) / step, (cy - c0) / step])
             try:
                 delta = np.linalg.solve(jacobian, observed - predicted)
             except np.linalg.LinAlgError:
@@ -368,9 +392,10 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
         return xy
 
     def iou_of(silhouette):
-        visible = silhouette & ~crop.any_occluder
-        union = (visible | crop.mask).sum()
-        return float((visible & crop.mask).sum()) / max(float(union), 1.0)
+        visible = cv2.bitwise_and(silhouette, free)
+        union = cv2.countNonZero(cv2.bitwise_or(visible, crop.mask))
+        return cv2.countNonZero(cv2.bitwise_and(visible, crop.mask)) / max(
+            float(union), 1.0)
 
     period = 90.0 if abs(size[0] - size[1]) < 1e-6 else 180.0
     best = None
@@ -393,11 +418,12 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
             score, xy, yaw = candidate_score, candidate_xy, candidate_yaw
     uv, silhouette = render(xy, yaw)
     predicted_area = _full_area(uv)
-    silhouette_area = max(float(silhouette.sum()), 1.0)
-    hidden = silhouette & ~crop.mask
+    silhouette_area = max(float(cv2.countNonZero(silhouette)), 1.0)
+    hidden = cv2.bitwise_and(silhouette, 1 - crop.mask)
     hidden_by = {}
     for name, occluder in crop.occluders.items():
-        fraction = float((hidden & occluder).sum()) / silhouette_area
+        fraction = cv2.countNonZero(cv2.bitwise_and(hidden, occluder)) \
+            / silhouette_area
         if fraction >= 0.05:
             hidden_by[name] = round(fraction, 3)
     return BoxFit(xy=xy, yaw=float(math.remainder(yaw, math.radians(period))),

@@ -1,0 +1,347 @@
+"""Tests of the motion source through Drake's harness, and in the station.
+
+In the harness tests the arm is a perfect follower: before each forced
+update the measured state is set to the commanded one (as in
+test_diff_ik_source.py), so they isolate the source's logic. The last test
+closes the loop through the station's plant and the impedance controller.
+"""
+
+import unittest
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import (
+    ConstantValueSource,
+    ConstantVectorSource,
+)
+
+from novaplan_drake.diff_ik_source import StepCommand, pose_error
+from novaplan_drake.motion_source import (
+    AddMotionSourceStack,
+    MotionPhase,
+    MotionSource,
+    MotionSourceConfig,
+    grounded_pose_trajectory,
+)
+from novaplan_drake.planning.transit import (
+    FailureKind,
+    ObstacleBox,
+    make_transit_collision_model,
+)
+from novaplan_drake.scenario import FR3_Q_READY, load_scenario
+from novaplan_drake.station import (
+    MakeArmControlModel,
+    MakeStation,
+    station_plant,
+)
+from novaplan_drake.types import (
+    GripperSchedule,
+    GroundedMotion,
+    MotionSourceKind,
+    MotionStatus,
+)
+
+DOWN = RotationMatrix.MakeXRotation(np.pi)
+# block_red's pose in the PickPlace scenario's directives.
+BLOCK_CENTER = np.array([0.5, -0.15, 0.0254])
+
+
+def grasp_and_lift(motion_id=1, p_WO=BLOCK_CENTER, lift=0.06, duration=1.5):
+    """Grasp at the block's centre, close, then lift (a grounded motion)."""
+    times = np.linspace(0.0, duration, 31)
+    fraction = np.clip((times - 0.4 * duration) / (0.6 * duration), 0, 1)
+    height = lift * fraction ** 2 * (3 - 2 * fraction)
+    poses = tuple(RigidTransform(DOWN, p_WO + [0, 0, z]) for z in height)
+    return GroundedMotion(
+        id=motion_id, source=MotionSourceKind.OBJECT, valid=True,
+        times=times, X_WE=poses,
+        gripper=GripperSchedule(np.array([0.0, 0.1 * duration]),
+                                np.array([0.085, 0.0])))
+
+
+class MotionSourceHarness(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.scenario = load_scenario(scenario_name="PickPlace",
+                                     scenario_text="{cameras: {}}")
+        cls.model = MakeArmControlModel(cls.scenario,
+                                        MakeStation(cls.scenario))
+        cls.collision_model = make_transit_collision_model(cls.scenario)
+
+    def setUp(self):
+        self.make(MotionSourceConfig())
+
+    def tearDown(self):
+        self.collision_model.set_obstacle_boxes([])
+
+    def make(self, config, q0=FR3_Q_READY):
+        self.config = config
+        self.dut = MotionSource(self.model, self.collision_model, config)
+        self.context = self.dut.CreateDefaultContext()
+        self.q0 = np.array(q0)
+        self.set_measured(self.q0)
+        self.dut.GetInputPort("step_command").FixValue(
+            self.context, [float(StepCommand.EXECUTE)])
+        self.dut.GetInputPort("grounded_motion").FixValue(
+            self.context, GroundedMotion.empty())
+        self.dut.ExecuteInitializationEvents(self.context)
+
+    def set_measured(self, q):
+        self.dut.GetInputPort("robot_state").FixValue(
+            self.context, np.concatenate([q, np.zeros(7)]))
+
+    def report(self):
+        return self.dut.GetOutputPort("motion_report").Eval(self.context)
+
+    def q_desired(self):
+        return self.dut.GetOutputPort("q_desired").Eval(self.context)
+
+    def step(self, count, follow=lambda q: q, on_step=None):
+        """Forced updates at the source's period, the arm following.
+
+        Returns the phases seen, in order.
+        """
+        phases = []
+        for _ in range(count):
+            self.set_measured(follow(self.q_desired()))
+            scratch = self.context.Clone()
+            self.dut.CalcForcedUnrestrictedUpdate(
+                context=self.context, state=scratch.get_mutable_state())
+            self.context.SetTimeStateAndParametersFrom(scratch)
+            self.context.SetTime(self.context.get_time()
+                                 + self.config.ik.period)
+            report = self.report()
+            if on_step is not None:
+                on_step(report)
+            if not phases or phases[-1] != report.phase:
+                phases.append(report.phase)
+            if report.status in (MotionStatus.DONE, MotionStatus.FAILED):
+                break
+        return phases
+
+    def tcp(self, q):
+        plant = self.model.plant
+        context = plant.CreateDefaultContext()
+        plant.SetPositions(context, q)
+        return self.model.tcp_frame().CalcPoseInWorld(context)
+
+
+class TestMotionSource(MotionSourceHarness):
+    def test_ports_match_the_differential_ik_source(self):
+        """The drop-in port names and sizes, no feedthrough to the status."""
+        for name in ("q_desired", "v_desired", "a_desired"):
+            self.assertEqual(self.dut.GetOutputPort(name).size(), 7)
+        self.assertEqual(self.dut.GetOutputPort("gripper_opening").size(), 1)
+        self.assertEqual(self.dut.GetOutputPort("motion_status").size(), 1)
+        self.assertEqual(self.dut.GetInputPort("robot_state").size(), 14)
+        self.assertEqual(self.dut.GetInputPort("step_command").size(), 1)
+        self.dut.GetInputPort("grounded_motion")
+        self.dut.GetOutputPort("motion_report")
+        self.assertFalse(self.dut.HasDirectFeedthrough(
+            self.dut.GetInputPort("grounded_motion").get_index(),
+            self.dut.GetOutputPort("motion_status").get_index()))
+
+    def test_initialization_holds_the_measured_posture(self):
+        """After initialization the command is the measured q, status idle."""
+        np.testing.assert_allclose(self.q_desired(), self.q0)
+        self.assertEqual(
+            self.dut.GetOutputPort("motion_status").Eval(self.context)[0],
+            MotionStatus.IDLE)
+        self.assertEqual(self.report().phase, MotionPhase.IDLE)
+
+    def test_valid_motion_runs_transit_track_retreat_done(self):
+        """A grasp-and-lift runs transit, approach, track, retreat, done."""
+        motion = grasp_and_lift()
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        openings = []
+        phases = self.step(2000, on_step=lambda report: openings.append(
+            self.dut.GetOutputPort("gripper_opening").Eval(
+                self.context)[0]))
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.DONE, report.reason)
+        self.assertEqual(phases, [MotionPhase.TRANSIT, MotionPhase.APPROACH,
+                                  MotionPhase.TRACK, MotionPhase.RETREAT,
+                                  MotionPhase.DONE])
+        self.assertEqual(set(report.phase_durations),
+                         {"transit", "approach", "track", "retreat"})
+        self.assertTrue(report.transit.success)
+        self.assertIn("planning", report.timings)
+        # Open on the way in, closed by the schedule, closed at the end.
+        self.assertEqual(openings[0], 0.085)
+        self.assertEqual(openings[-1], 0.0)
+        # The TCP ends 10 cm above the motion's last pose.
+        X_WE = self.tcp(self.q_desired())
+        expected = motion.X_WE[-1].translation() + [0, 0, 0.10]
+        np.testing.assert_allclose(X_WE.translation(), expected, atol=2e-3)
+        # The same motion is not started again.
+        q_done = self.q_desired()
+        self.step(5)
+        self.assertEqual(self.report().status, MotionStatus.DONE)
+        np.testing.assert_allclose(self.q_desired(), q_done)
+
+    def test_transit_command_is_smooth_and_collision_free(self):
+        """Around a planted box the transit's q/v/a agree and stay free."""
+        self.collision_model.set_obstacle_boxes([ObstacleBox(
+            "post", (0.08, 0.08, 0.5), RigidTransform([0.31, 0.0, 0.35]))])
+        q0 = np.array(FR3_Q_READY)
+        q0[0] = -1.2
+        self.make(MotionSourceConfig(), q0=q0)
+        motion = grasp_and_lift(p_WO=np.array([0.3, 0.3, 0.0254]))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        samples = []
+
+        def record(report):
+            if report.phase == MotionPhase.TRANSIT:
+                samples.append(self.q_desired().copy())
+
+        self.step(600, on_step=record)
+        report = self.report()
+        self.assertTrue(report.transit.success, report.reason)
+        self.assertTrue(report.transit.used_planner)
+        self.assertGreater(len(samples), 50)
+        with self.collision_model.padding_as(0.0):
+            self.assertTrue(all(self.collision_model.is_collision_free(
+                q, 0.085) for q in samples))
+        steps = np.diff(np.array(samples), axis=0) / self.config.ik.period
+        velocity_limits = 0.5 * self.model.velocity_limits()[1]
+        self.assertTrue(np.all(np.abs(steps) <= velocity_limits * 1.01))
+
+    def test_invalid_motion_fails_with_its_reason(self):
+        """A rejected GroundedMotion fails with its reason, nothing moves."""
+        self.dut.GetInputPort("grounded_motion").FixValue(
+            self.context, GroundedMotion.rejected(4, "hand out of view"))
+        self.step(3)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failure_kind, FailureKind.REJECTED)
+        self.assertIn("hand out of view", report.reason)
+        self.assertEqual(report.motion_id, 4)
+        np.testing.assert_allclose(self.q_desired(), self.q0, atol=1e-12)
+
+    def test_unreachable_first_pose_fails_before_moving(self):
+        """An unreachable first pose is an IK failure, reported, no motion."""
+        motion = grasp_and_lift(p_WO=np.array([1.5, 0.0, 0.3]))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        self.step(3)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertTrue(report.reason.startswith(
+            "IK failure: no collision-free configuration for the first "
+            "pose"), report.reason)
+        self.assertEqual(report.failed_phase, MotionPhase.IDLE)
+        np.testing.assert_allclose(self.q_desired(), self.q0, atol=1e-12)
+
+    def test_motion_into_the_table_is_refused(self):
+        """A path that drives the fingers into the table fails up front."""
+        motion = grasp_and_lift(lift=-0.06)
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        self.step(3)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failure_kind, FailureKind.COLLISION,
+                         report.reason)
+        self.assertIn("table_top", report.reason)
+
+    def test_hold_command_does_not_start(self):
+        """With step_command HOLD a new motion is not started."""
+        self.dut.GetInputPort("step_command").FixValue(
+            self.context, [float(StepCommand.HOLD)])
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          grasp_and_lift())
+        self.step(3)
+        self.assertEqual(self.report().status, MotionStatus.IDLE)
+
+    def test_blocked_arm_fails_as_a_collision(self):
+        """If the arm stops following the transit, the motion fails."""
+        motion = grasp_and_lift(p_WO=np.array([0.3, 0.3, 0.0254]))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        self.step(400, follow=lambda q: self.q0)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failure_kind, FailureKind.COLLISION)
+        self.assertIn("does not follow the transit", report.reason)
+
+    def test_arm_short_of_the_transit_goal_times_out(self):
+        """An arm that stays 0.05 rad short of the goal is a timeout."""
+        motion = grasp_and_lift()
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        offset = np.r_[0.05, np.zeros(6)]
+        self.step(1000, follow=lambda q: q + offset)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failure_kind, FailureKind.TIMEOUT,
+                         report.reason)
+        self.assertEqual(report.failed_phase, MotionPhase.TRANSIT)
+
+    def test_grounded_times_are_shifted_with_the_schedule(self):
+        """A motion whose times start at 2 s runs from 0, schedule too."""
+        motion = grasp_and_lift()
+        shifted = GroundedMotion(
+            id=2, source=motion.source, valid=True, times=motion.times + 2.0,
+            X_WE=motion.X_WE, gripper=GripperSchedule(
+                motion.gripper.times + 2.0, motion.gripper.openings))
+        trajectory = grounded_pose_trajectory(shifted)
+        self.assertEqual(trajectory.times[0], 0.0)
+        self.assertEqual(trajectory.gripper.opening_at(0.1), 0.085)
+        self.assertEqual(trajectory.gripper.opening_at(0.2), 0.0)
+
+
+class TestMotionSourceInTheStation(unittest.TestCase):
+    def test_grasp_and_lift_closes_the_loop(self):
+        """In the station, the source grasps and lifts the block: done."""
+        scenario = load_scenario(scenario_name="PickPlace",
+                                 scenario_text="{cameras: {}}")
+        builder = DiagramBuilder()
+        station = builder.AddNamedSystem("station", MakeStation(scenario))
+        config = MotionSourceConfig(approach_distance=0.06,
+                                    retreat_height=0.05)
+        stack = AddMotionSourceStack(builder, station, scenario, config)
+        motion = builder.AddSystem(ConstantValueSource(
+            AbstractValue.Make(grasp_and_lift(motion_id=3))))
+        command = builder.AddSystem(ConstantVectorSource(
+            [float(StepCommand.EXECUTE)]))
+        source = stack.motion_source
+        builder.Connect(motion.get_output_port(),
+                        source.GetInputPort("grounded_motion"))
+        builder.Connect(command.get_output_port(),
+                        source.GetInputPort("step_command"))
+        diagram = builder.Build()
+        simulator = Simulator(diagram)
+        ApplySimulatorConfig(scenario.simulator_config, simulator)
+        root = simulator.get_mutable_context()
+        source_context = source.GetMyContextFromRoot(root)
+        simulator.Initialize()
+        report = None
+        while root.get_time() < 8.0:
+            simulator.AdvanceTo(root.get_time() + 0.25)
+            report = source.GetOutputPort("motion_report").Eval(
+                source_context)
+            if report.status in (MotionStatus.DONE, MotionStatus.FAILED):
+                break
+        self.assertEqual(report.status, MotionStatus.DONE, report.reason)
+        # Ground truth, for the test's verdict only: the block came along.
+        plant = station_plant(station)
+        plant_context = plant.GetMyContextFromRoot(root)
+        X_WO = plant.EvalBodyPoseInWorld(plant_context,
+                                         plant.GetBodyByName("block_red"))
+        self.assertGreater(X_WO.translation()[2] - BLOCK_CENTER[2], 0.08)
+        # The arm tracked its command closely at the end.
+        state = station.GetOutputPort("fr3.state_estimated").Eval(
+            station.GetMyContextFromRoot(root))
+        X_WE_measured = stack.collision_model.tcp_pose(state[:7])
+        X_WE_command = stack.collision_model.tcp_pose(
+            source.GetOutputPort("q_desired").Eval(source_context))
+        self.assertLess(pose_error(X_WE_measured, X_WE_command)[0], 0.01)
+
+
+if __name__ == "__main__":
+    unittest.main()
