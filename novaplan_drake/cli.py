@@ -45,6 +45,16 @@ def _demo_pick_place(args) -> int:
     return 0 if result.success else 1
 
 
+def _demo_task(args) -> int:
+    from novaplan_drake.episode import run_episode
+    result = run_episode(task_name=args.task, method=args.method,
+                         seed=args.seed, severity=args.severity,
+                         run_dir=args.run_dir, record=args.record,
+                         headless=args.headless, progress=True)
+    _print_result(result, args.json)
+    return 0 if result["success"] else 1
+
+
 def _bench_station(args) -> int:
     from novaplan_drake.bench.station import run_station_benchmark
     result = run_station_benchmark(scenario_file=args.scenario_file,
@@ -108,8 +118,29 @@ def make_parser() -> argparse.ArgumentParser:
                         help="Python logging level (default WARNING)")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    demo = commands.add_parser("demo", help="run a demonstration")
-    demos = demo.add_subparsers(dest="demo", required=True)
+    demo = commands.add_parser(
+        "demo", help="run a task episode (default: four-layer block "
+                     "stacking with NovaPlan on the embedded backends), or "
+                     "a named demonstration")
+    demo.add_argument("--task", default="stacking",
+                      help="the task (see novaplan_drake.tasks)")
+    demo.add_argument("--method", default="novaplan",
+                      help="novaplan, novaflow, novaplan-no-hand-flow, "
+                           "novaplan-no-recovery or novaplan-greedy")
+    demo.add_argument("--seed", type=int, default=0,
+                      help="seed of the scene and every model call")
+    demo.add_argument("--severity", choices=["clean", "default", "hard"],
+                      help="the twin video model's artifact severity")
+    demo.add_argument("--headless", action="store_true",
+                      help="no live Meshcat; run as fast as possible")
+    demo.add_argument("--record", metavar="HTML",
+                      help="save a standalone Meshcat replay here")
+    demo.add_argument("--run-dir", help="where to write the run directory "
+                                        "(default runs/<task>_<method>_<seed>)")
+    demo.add_argument("--json", action="store_true",
+                      help="print the result as one JSON line")
+    demo.set_defaults(handler=_demo_task)
+    demos = demo.add_subparsers(dest="demo", required=False)
     pick_place = demos.add_parser(
         "pick-place", help="a scripted pick-and-place of one block through "
                            "the differential-IK source, the impedance "
@@ -188,10 +219,12 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(levelname)s %(name)s: %(message)s")
     from novaplan_drake.language import ActionParseError
+    from novaplan_drake.tasks import TaskError
     from novaplan_drake.scenario import ScenarioError
     try:
         return args.handler(args)
-    except (ScenarioError, FileNotFoundError, ActionParseError) as error:
+    except (ScenarioError, FileNotFoundError, ActionParseError,
+            TaskError) as error:
         print(f"novaplan: error: {error}", file=sys.stderr)
         return 2
 

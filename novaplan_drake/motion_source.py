@@ -36,7 +36,10 @@ from pydrake.systems.framework import (
     LeafSystem,
 )
 
-from novaplan_drake.controllers import ArmControlModel, JointImpedanceController
+from novaplan_drake.controllers import (
+    ArmControlModel,
+    JointImpedanceController,
+)
 from novaplan_drake.diff_ik_source import (
     FR3_MAX_ROTATIONAL_SPEED,
     FR3_MAX_TRANSLATIONAL_SPEED,
@@ -71,6 +74,9 @@ class MotionPhase:
     """The phases of one motion, as reported."""
 
     IDLE = "idle"
+    # Checking and planning a new motion (inside one update event): a
+    # failure here means nothing moved.
+    PLANNING = "planning"
     TRANSIT = "transit"
     APPROACH = "approach"
     TRACK = "track"
@@ -400,9 +406,8 @@ class MotionSource(LeafSystem):
         new.approach = None
         new.track = PoseTrajectory.empty()
         new.timings, new.phase_durations, new.notes = {}, {}, ()
-        new.phase = MotionPhase.IDLE
+        new.phase = MotionPhase.PLANNING
         new.phase_start_time = now
-        self._hold(new, q_measured, now)
         timings = {}
         try:
             self._prepare(new, motion, q_measured, now, timings)
@@ -782,28 +787,24 @@ class MotionSourceStack:
 
 
 def AddMotionSourceStack(builder: DiagramBuilder, station: Diagram,
-                         scenario: Scenario,
+                         scenario: Scenario, model: ArmControlModel,
                          config: MotionSourceConfig | None = None,
-                         model: ArmControlModel | None = None,
                          collision_model: TransitCollisionModel | None = None
                          ) -> MotionSourceStack:
     """Adds the motion source + joint impedance controller to a builder.
 
     The same wiring as control_stack.AddArmControlStack, with MotionSource
-    in place of the differential-IK source. `grounded_motion` and
-    `step_command` of the source are left for the caller to connect.
+    in place of the differential-IK source. `model` is the controller's arm
+    model (station.MakeArmControlModel; this module may not import the
+    station). The collision model is built from the scenario's model files
+    unless given. `grounded_motion` and `step_command` of the source are
+    left for the caller to connect.
     """
-    # Imported here: station.py is the simulator's module, and the motion
-    # source itself must not depend on it (only this wiring helper does,
-    # for the controller's model).
-    from novaplan_drake.station import MakeArmControlModel
-
     config = config or MotionSourceConfig()
     prefix = scenario.arm_model
     driver = scenario.model_drivers.get(prefix)
     if not isinstance(driver, JointImpedanceDriver):
         driver = JointImpedanceDriver()
-    model = model or MakeArmControlModel(scenario, station)
     collision_model = collision_model or make_transit_collision_model(
         scenario, padding=config.transit.padding,
         edge_step_size=config.transit.edge_step_size)

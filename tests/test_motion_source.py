@@ -234,7 +234,7 @@ class TestMotionSource(MotionSourceHarness):
         self.assertTrue(report.reason.startswith(
             "IK failure: no collision-free configuration for the first "
             "pose"), report.reason)
-        self.assertEqual(report.failed_phase, MotionPhase.IDLE)
+        self.assertEqual(report.failed_phase, MotionPhase.PLANNING)
         np.testing.assert_allclose(self.q_desired(), self.q0, atol=1e-12)
 
     def test_motion_into_the_table_is_refused(self):
@@ -304,7 +304,9 @@ class TestMotionSourceInTheStation(unittest.TestCase):
         station = builder.AddNamedSystem("station", MakeStation(scenario))
         config = MotionSourceConfig(approach_distance=0.06,
                                     retreat_height=0.05)
-        stack = AddMotionSourceStack(builder, station, scenario, config)
+        stack = AddMotionSourceStack(
+            builder, station, scenario,
+            MakeArmControlModel(scenario, station), config)
         motion = builder.AddSystem(ConstantValueSource(
             AbstractValue.Make(grasp_and_lift(motion_id=3))))
         command = builder.AddSystem(ConstantVectorSource(
