@@ -30,7 +30,11 @@ from pydrake.multibody.parsing import (
     Parser,
     ProcessModelDirectives,
 )
-from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
+from pydrake.multibody.plant import (
+    AddMultibodyPlant,
+    DiscreteContactApproximation,
+    MultibodyPlant,
+)
 from pydrake.multibody.tree import (
     ModelInstanceIndex,
     PdControllerGains,
@@ -234,7 +238,13 @@ def _add_camera(builder, plant, scene_graph, name, camera_driver):
 
 
 def MakeStation(scenario: Scenario, meshcat=None) -> Diagram:
-    """Builds the simulated station diagram described by `scenario`."""
+    """Builds the station diagram described by `scenario`: the simulated
+    one, or with `scenario.hardware` the hardware station (LCM to the real
+    robot, hardware_station.MakeHardwareStation), with the same ports."""
+    if scenario.hardware:
+        # Imported here: hardware_station builds on this module.
+        from novaplan_drake.hardware_station import MakeHardwareStation
+        return MakeHardwareStation(scenario, meshcat)
     builder = DiagramBuilder()
 
     # Create the multibody plant and scene graph.
@@ -338,6 +348,29 @@ def MakeStation(scenario: Scenario, meshcat=None) -> Diagram:
     return diagram
 
 
+def MakeModelPlant(scenario: Scenario) -> MultibodyPlant:
+    """The scenario's models in a plant that is never simulated.
+
+    The hardware station has no simulator, but the controller's model of
+    the arm and its payload still comes from the scenario's directives; the
+    gripper starts at the initial opening, as in the simulated station.
+    """
+    plant = MultibodyPlant(time_step=scenario.plant_config.time_step)
+    # The gripper's mimic joint becomes a coupler constraint, which needs
+    # SAP even though this plant is never stepped.
+    plant.set_discrete_contact_approximation(
+        DiscreteContactApproximation.kSap)
+    _process_directives(scenario, plant)
+    plant.Finalize()
+    gripper_name, gripper_driver = _find_driver(scenario, GripperDriver)
+    if gripper_driver is not None:
+        gripper = _model_instance(plant, gripper_name, "model_drivers")
+        q_finger = finger_position_for_opening(
+            scenario.initial_gripper_opening, gripper_driver.max_opening)
+        plant.SetDefaultPositions(gripper, [q_finger, q_finger])
+    return plant
+
+
 def station_plant(station: Diagram) -> MultibodyPlant:
     """The station's plant (ground truth: for predicates and tests only)."""
     return station.GetSubsystemByName("plant")
@@ -351,9 +384,11 @@ def MakeArmControlModel(scenario: Scenario,
     the station's default configuration; the TCP frame is read from the
     gripper model. Nothing here depends on the simulated state.
     """
-    plant = station_plant(station)
+    # The hardware station has no plant: use the scenario's models.
+    plant = (station_plant(station) if station.HasSubsystemNamed("plant")
+             else MakeModelPlant(scenario))
     context = plant.CreateDefaultContext()
-    arm = plant.GetModelInstanceByName(scenario.arm_model)
+    arm = _model_instance(plant, scenario.arm_model, "arm_model")
     _, driver = _find_driver(scenario, JointImpedanceDriver)
     driver = driver or JointImpedanceDriver()
     flange = plant.GetBodyByName("fr3_link8", arm)
