@@ -42,7 +42,11 @@ from novaplan_drake.planner import NovaPlanPlanner, Phase, PlannerConfig
 from novaplan_drake.run_recorder import RunRecorder, atomic_write_json
 from novaplan_drake.scenario import Scenario, load_scenario
 from novaplan_drake.sensors import camera_intrinsics
-from novaplan_drake.station import MakeStation, station_plant
+from novaplan_drake.station import (
+    MakeArmControlModel,
+    MakeStation,
+    station_plant,
+)
 from novaplan_drake.tasks import get_task
 
 LOGGER = logging.getLogger(__name__)
@@ -120,7 +124,8 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
         FlowGroundingConfig(hand_flow_enabled=config.hand_flow_enabled)))
 
     # The motion source and the joint impedance controller.
-    motion = AddMotionSourceStack(builder, station, scenario)
+    motion = AddMotionSourceStack(builder, station, scenario,
+                                  MakeArmControlModel(scenario, station))
     source = motion.motion_source
 
     # Wiring: ports only.

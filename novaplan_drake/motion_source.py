@@ -513,8 +513,8 @@ class MotionSource(LeafSystem):
                             q, opening)
                         return (f"{FailureKind.COLLISION}: grounded motion "
                                 f"{track.id} refused: the pose at "
-                                f"t={time_s:.3f} s (TCP at {p} m) puts "
-                                f"{pairs}")
+                                f"t={time_s:.3f} s (TCP at {p} m) "
+                                f"collides: {pairs}")
             q_guess = q
         return ""
 
@@ -636,6 +636,7 @@ class MotionSource(LeafSystem):
     def _step_tracking(self, new: MotionSourceState, robot_state, now: float):
         config = self._config
         phase = new.phase
+        q_previous = new.tracking.q
         tracking = self._step_tracker(new.tracking, new.phase_trajectory,
                                       robot_state, now)
         new.tracking = tracking
@@ -648,7 +649,7 @@ class MotionSource(LeafSystem):
             return
         if tracking.status == MotionStatus.RUNNING:
             if config.check_tracking_collisions:
-                self._check_command_collision(new, now, elapsed)
+                self._check_command_collision(new, now, elapsed, q_previous)
                 if new.status == MotionStatus.FAILED:
                     return
             limit = (new.phase_trajectory.duration + config.ik.settle_time
@@ -674,7 +675,7 @@ class MotionSource(LeafSystem):
                                   in new.phase_durations.items())
             new.reason = f"motion {new.motion_id} done ({durations})"
 
-    def _check_command_collision(self, new, now, elapsed):
+    def _check_command_collision(self, new, now, elapsed, q_previous):
         collision_model = self._collision_model
         q = new.tracking.q
         with collision_model.padding_as(
@@ -683,9 +684,11 @@ class MotionSource(LeafSystem):
                 return
             pairs = collision_model.describe_collisions(q,
                                                         new.gripper_opening)
+        # Hold the last command that was free, not the one that is not.
         self._fail(new, now, (
             f"{FailureKind.COLLISION}: {new.phase} of motion "
-            f"{new.motion_id} at t={elapsed:.2f} s would put {pairs}"))
+            f"{new.motion_id} at t={elapsed:.2f} s would collide: {pairs}"),
+            hold_q=q_previous)
 
     def _retreat_trajectory(self, new: MotionSourceState) -> PoseTrajectory:
         config = self._config

@@ -324,9 +324,14 @@ class GroundedMotion(_Immutable):
         if not self.valid:
             raise ValueError(f"GroundedMotion {self.id} was rejected: "
                              f"{self.rejection_reason}")
-        times = np.asarray(self.times, dtype=float) - float(self.times[0])
+        start = float(self.times[0])
+        times = np.asarray(self.times, dtype=float) - start
+        gripper = self.gripper
+        if gripper is not None:
+            # The schedule shares the motion's clock: shift it too.
+            gripper = GripperSchedule(gripper.times - start, gripper.openings)
         return PoseTrajectory(id=self.id, times=times, X_WE=tuple(self.X_WE),
-                              gripper=self.gripper)
+                              gripper=gripper)
 
 
 class FailureMode(str, enum.Enum):

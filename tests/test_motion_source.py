@@ -249,6 +249,29 @@ class TestMotionSource(MotionSourceHarness):
                          report.reason)
         self.assertIn("table_top", report.reason)
 
+    def test_collision_while_tracking_is_caught(self):
+        """A path through a planted wall fails up front, or while tracked."""
+        self.collision_model.set_obstacle_boxes([ObstacleBox(
+            "wall", (0.12, 0.02, 0.08), RigidTransform([0.5, -0.05, 0.04]))])
+        times = np.linspace(0.0, 1.5, 31)
+        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
+                                                           0])
+                      for t in times)
+        motion = GroundedMotion(id=6, source=MotionSourceKind.OBJECT,
+                                valid=True, times=times, X_WE=poses)
+        for samples, failed_phase in ((5, MotionPhase.PLANNING),
+                                      (0, MotionPhase.TRACK)):
+            self.make(MotionSourceConfig(reachability_samples=samples))
+            self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                              motion)
+            self.step(2000)
+            report = self.report()
+            self.assertEqual(report.status, MotionStatus.FAILED)
+            self.assertEqual(report.failure_kind, FailureKind.COLLISION,
+                             report.reason)
+            self.assertEqual(report.failed_phase, failed_phase)
+            self.assertIn("an obstacle box", report.reason)
+
     def test_hold_command_does_not_start(self):
         """With step_command HOLD a new motion is not started."""
         self.dut.GetInputPort("step_command").FixValue(
