@@ -1,10 +1,15 @@
 """Wires the arm's control stack to a station.
 
-    trajectory source (differential IK) -> joint impedance controller
+    trajectory source (differential IK) -> command safety filter
+        -> joint impedance controller -> torque safety filter
         -> station fr3.actuation;  source gripper_opening -> gripper.position
 
-The stack reads only the station's exported ports (measured state), never
-its plant, so it is the same against the simulated or the real station.
+On a hardware station in position mode (no fr3.actuation input; FCI's joint
+impedance tracks the positions) the filtered positions go to fr3.position
+and there is no controller. `safety.enabled: false` leaves the filters out
+(simulation only). The stack reads only the station's exported ports
+(measured state), never its plant, so it is the same against the simulated
+or the real station.
 """
 
 import dataclasses as dc
@@ -16,6 +21,12 @@ from novaplan_drake.diff_ik_source import (
     DifferentialIkConfig,
     DifferentialIkTrajectorySource,
 )
+from novaplan_drake.hardware_station import controller_compensates_gravity
+from novaplan_drake.safety import (
+    CommandSafetyFilter,
+    TorqueSafetyFilter,
+    TrackingHeartbeat,
+)
 from novaplan_drake.scenario import JointImpedanceDriver, Scenario
 from novaplan_drake.station import MakeArmControlModel
 
@@ -25,8 +36,13 @@ class ArmControlStack:
     """The systems of the stack, as added to a builder."""
 
     model: ArmControlModel
-    controller: JointImpedanceController
+    # None on a hardware station in position mode.
+    controller: JointImpedanceController | None
     trajectory_source: DifferentialIkTrajectorySource
+    # None with safety.enabled false; the torque filter is also None
+    # without a controller.
+    safety_filter: CommandSafetyFilter | None = None
+    torque_filter: TorqueSafetyFilter | None = None
 
 
 def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
@@ -34,31 +50,78 @@ def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
                        ik_config: DifferentialIkConfig | None = None,
                        model: ArmControlModel | None = None
                        ) -> ArmControlStack:
-    """Adds controller + trajectory source; leaves `trajectory` and
-    `step_command` of the source unconnected for the caller."""
+    """Adds trajectory source, safety filters and controller; leaves
+    `trajectory` and `step_command` of the source unconnected for the
+    caller."""
     prefix = scenario.arm_model
     driver = scenario.model_drivers.get(prefix)
     if not isinstance(driver, JointImpedanceDriver):
         driver = JointImpedanceDriver()
     model = model or MakeArmControlModel(scenario, station)
-    controller = builder.AddNamedSystem(
-        f"{prefix}.impedance_controller",
-        JointImpedanceController(model, driver))
     source = builder.AddNamedSystem(
         f"{prefix}.trajectory_source",
         DifferentialIkTrajectorySource(
             model, ik_config or DifferentialIkConfig(),
             initial_gripper_opening=scenario.initial_gripper_opening))
     state = station.GetOutputPort(f"{prefix}.state_estimated")
-    builder.Connect(state, controller.GetInputPort("state_estimated"))
     builder.Connect(state, source.GetInputPort("robot_state"))
-    for name in ("q_desired", "v_desired", "a_desired"):
-        builder.Connect(source.GetOutputPort(name),
-                        controller.GetInputPort(name))
-    builder.Connect(controller.GetOutputPort("actuation"),
-                    station.GetInputPort(f"{prefix}.actuation"))
+    command = {name: source.GetOutputPort(name)
+               for name in ("q_desired", "v_desired", "a_desired")}
+    # A hardware station says when its measurement is valid.
+    ready_name = f"{prefix}.status_ok"
+    ready = (station.GetOutputPort(ready_name)
+             if station.HasOutputPort(ready_name) else None)
+
+    safety_filter = None
+    if scenario.safety.enabled:
+        safety_filter = builder.AddNamedSystem(
+            f"{prefix}.safety_filter",
+            CommandSafetyFilter(model, scenario.safety))
+        for name, port in command.items():
+            builder.Connect(port, safety_filter.GetInputPort(name))
+        builder.Connect(state, safety_filter.GetInputPort("state_estimated"))
+        heartbeat = builder.AddNamedSystem(f"{prefix}.source_heartbeat",
+                                           TrackingHeartbeat())
+        builder.Connect(source.GetOutputPort("tracking"),
+                        heartbeat.GetInputPort("tracking"))
+        builder.Connect(heartbeat.GetOutputPort("heartbeat"),
+                        safety_filter.GetInputPort("heartbeat"))
+        if ready is not None:
+            builder.Connect(ready, safety_filter.GetInputPort("robot_ready"))
+        command = {name: safety_filter.GetOutputPort(name)
+                   for name in command}
+
+    controller = None
+    torque_filter = None
+    if station.HasInputPort(f"{prefix}.actuation"):
+        controller = builder.AddNamedSystem(
+            f"{prefix}.impedance_controller",
+            JointImpedanceController(
+                model, driver,
+                compensate_gravity=controller_compensates_gravity(scenario)))
+        builder.Connect(state, controller.GetInputPort("state_estimated"))
+        for name, port in command.items():
+            builder.Connect(port, controller.GetInputPort(name))
+        actuation = controller.GetOutputPort("actuation")
+        if scenario.safety.enabled:
+            torque_filter = builder.AddNamedSystem(
+                f"{prefix}.torque_filter",
+                TorqueSafetyFilter(model, scenario.safety))
+            builder.Connect(actuation,
+                            torque_filter.GetInputPort("actuation_requested"))
+            if ready is not None:
+                builder.Connect(ready,
+                                torque_filter.GetInputPort("robot_ready"))
+            actuation = torque_filter.GetOutputPort("actuation")
+        builder.Connect(actuation,
+                        station.GetInputPort(f"{prefix}.actuation"))
+    else:
+        builder.Connect(command["q_desired"],
+                        station.GetInputPort(f"{prefix}.position"))
     if station.HasInputPort("gripper.position"):
         builder.Connect(source.GetOutputPort("gripper_opening"),
                         station.GetInputPort("gripper.position"))
     return ArmControlStack(model=model, controller=controller,
-                           trajectory_source=source)
+                           trajectory_source=source,
+                           safety_filter=safety_filter,
+                           torque_filter=torque_filter)

@@ -48,6 +48,7 @@ from novaplan_drake.station import (
     station_plant,
 )
 from novaplan_drake.tasks import get_task
+from novaplan_drake.visualization import EpisodeVisualizer
 
 LOGGER = logging.getLogger(__name__)
 
@@ -148,6 +149,17 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
                     source.GetInputPort("step_command"))
     builder.Connect(source.GetOutputPort("motion_status"),
                     planner.GetInputPort("motion_status"))
+
+    # What the planner thinks, beside the scene in Meshcat.
+    if meshcat is not None:
+        visualizer = builder.AddNamedSystem("episode_visualizer",
+                                            EpisodeVisualizer(meshcat))
+        builder.Connect(planner.GetOutputPort("planner_state"),
+                        visualizer.GetInputPort("planner_state"))
+        builder.Connect(planner.GetOutputPort("reference_video"),
+                        visualizer.GetInputPort("reference_video"))
+        builder.Connect(grounding.GetOutputPort("grounded_motion"),
+                        visualizer.GetInputPort("grounded_motion"))
 
     diagram = builder.Build()
     diagram.set_name(f"{method}_{task.name}")
