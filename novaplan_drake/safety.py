@@ -25,15 +25,14 @@ is not safe, and this is what FCI's own rate limiter does.
 
 Every refusal is counted on a `refusal_count` output port and logged with
 python logging at WARNING, naming the limit, the joint (or the TCP) and the
-value. A run of identical refusals (the same limits on the same joints, one
-per period while a command is held) logs its first line, then one line a
-second with the count, so that a hold does not flood the log.
+value. Repeats of a refusal (the same limit on the same joint, e.g. one per
+period while a command is held) log at most one line a second, which
+carries their count and peak value, so that a hold does not flood the log.
 
 The checks are plain functions of `ArmSafetyLimits`; the systems are thin
 adapters around them.
 """
 
-import copy
 import dataclasses as dc
 import logging
 
@@ -48,8 +47,8 @@ from novaplan_drake.scenario import SafetyConfig, ScenarioError
 
 _logger = logging.getLogger(__name__)
 
-# A run of identical refusals logs again after this long (s of diagram
-# time), with the count.
+# Repeats of a refusal log again after this long (s of diagram time), with
+# their count.
 _REPEAT_LOG_INTERVAL = 1.0
 
 
@@ -140,6 +139,10 @@ class ArmSafetyLimits:
         self._plant = model.plant
         self._plant_context = self._plant.CreateDefaultContext()
         self._tcp = model.tcp_frame()
+        # The last command checked and its TCP pose (a memo: the next
+        # check's previous command is usually this one).
+        self._last_q = np.full(self.num_joints, np.nan)
+        self._last_X_WT = None
 
     @property
     def num_joints(self) -> int:
@@ -151,14 +154,21 @@ class ArmSafetyLimits:
         return self._plant.CalcRelativeTransform(
             self._plant_context, self._plant.world_frame(), self._tcp)
 
-    def tcp_velocity(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """V_WT = [w; v], the TCP's spatial velocity in the world."""
-        self._plant.SetPositions(self._plant_context, q)
-        J_WT = self._plant.CalcJacobianSpatialVelocity(
-            self._plant_context, JacobianWrtVariable.kV, self._tcp,
-            np.zeros(3), self._plant.world_frame(),
-            self._plant.world_frame())
-        return J_WT @ v
+    def _tcp_pose_and_velocity(self, q: np.ndarray, v: np.ndarray):
+        """(X_WT, V_WT = [w; v] in the world) for positions q, velocities v.
+        """
+        plant, plant_context = self._plant, self._plant_context
+        plant.SetPositions(plant_context, q)
+        X_WT = plant.CalcRelativeTransform(plant_context, plant.world_frame(),
+                                           self._tcp)
+        J_WT = plant.CalcJacobianSpatialVelocity(
+            plant_context, JacobianWrtVariable.kV, self._tcp, np.zeros(3),
+            plant.world_frame(), plant.world_frame())
+        return X_WT, J_WT @ v
+
+    def _joint_refusals(self, flags, values, limit, bounds, unit):
+        return [Refusal(limit, self.joint_names[i], float(values[i]),
+                        bounds[i], unit) for i in np.flatnonzero(flags)]
 
     def check_joint_command(self, q: np.ndarray, v: np.ndarray,
                             q_previous: np.ndarray, q_measured: np.ndarray,
@@ -168,45 +178,53 @@ class ArmSafetyLimits:
         `q_previous` is the last safe command, `dt` the time since it.
         """
         config = self.config
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
-            bad = int(np.flatnonzero(~(np.isfinite(q) & np.isfinite(v)))[0])
+        finite = np.isfinite(q) & np.isfinite(v)
+        if not np.all(finite):
+            bad = int(np.flatnonzero(~finite)[0])
             value = q[bad] if not np.isfinite(q[bad]) else v[bad]
             return [Refusal("command value", self.joint_names[bad],
                             float(value), "finite values", "")]
         refusals = []
-        for i, name in enumerate(self.joint_names):
-            lower, upper = self.position_lower[i], self.position_upper[i]
-            if not lower <= q[i] <= upper:
-                refusals.append(Refusal("position", name, float(q[i]),
-                                        _range_text(lower, upper, "rad"),
-                                        "rad"))
-            speed_max = self.velocity_max[i]
-            if abs(v[i]) > speed_max:
-                refusals.append(Refusal("velocity", name, float(v[i]),
-                                        f"{speed_max:.4f} rad/s", "rad/s"))
-            # A small tolerance for the round-off of integrated commands.
-            step_speed = abs(q[i] - q_previous[i]) / dt
-            if step_speed > speed_max * (1 + 1e-6) + 1e-9:
-                refusals.append(Refusal(
-                    "velocity of the step from the last safe command", name,
-                    float(step_speed), f"{speed_max:.4f} rad/s", "rad/s"))
-            deviation = abs(q[i] - q_measured[i])
-            if deviation > config.max_position_deviation:
-                refusals.append(Refusal(
-                    "distance from the measured position", name,
-                    float(deviation),
-                    f"{config.max_position_deviation:.4f} rad", "rad"))
-        X_WT = self.tcp_pose(q)
+        lower, upper = self.position_lower, self.position_upper
+        outside = (q < lower) | (q > upper)
+        step_speed = np.abs(q - q_previous) / dt
+        # A small tolerance for the round-off of integrated commands.
+        too_fast = np.abs(v) > self.velocity_max
+        step_too_fast = step_speed > self.velocity_max * (1 + 1e-6) + 1e-9
+        deviation = np.abs(q - q_measured)
+        too_far = deviation > config.max_position_deviation
+        if np.any(outside | too_fast | step_too_fast | too_far):
+            n = self.num_joints
+            refusals += self._joint_refusals(
+                outside, q, "position",
+                [_range_text(lower[i], upper[i], "rad") for i in range(n)],
+                "rad")
+            speed_text = [f"{x:.4f} rad/s" for x in self.velocity_max]
+            refusals += self._joint_refusals(too_fast, v, "velocity",
+                                             speed_text, "rad/s")
+            refusals += self._joint_refusals(
+                step_too_fast, step_speed,
+                "velocity of the step from the last safe command",
+                speed_text, "rad/s")
+            refusals += self._joint_refusals(
+                too_far, deviation, "distance from the measured position",
+                [f"{config.max_position_deviation:.4f} rad"] * n, "rad")
+        X_WT, V_WT = self._tcp_pose_and_velocity(q, v)
+        # The previous command's pose is usually the last one computed.
+        if not np.array_equal(q_previous, self._last_q):
+            self._last_X_WT = self.tcp_pose(q_previous)
+        X_WT_previous = self._last_X_WT
+        self._last_q, self._last_X_WT = np.array(q), X_WT
         p_WT = X_WT.translation()
-        for axis, name in enumerate("xyz"):
-            lower = self.workspace_lower[axis]
-            upper = self.workspace_upper[axis]
-            if not lower <= p_WT[axis] <= upper:
-                refusals.append(Refusal(
-                    f"position {name} (workspace box)", "TCP",
-                    float(p_WT[axis]), _range_text(lower, upper, "m"), "m"))
-        V_WT = self.tcp_velocity(q, v)
-        X_WT_previous = self.tcp_pose(q_previous)
+        outside_box = ((p_WT < self.workspace_lower)
+                       | (p_WT > self.workspace_upper))
+        for axis in np.flatnonzero(outside_box):
+            name = "xyz"[axis]
+            refusals.append(Refusal(
+                f"position {name} (workspace box)", "TCP",
+                float(p_WT[axis]),
+                _range_text(self.workspace_lower[axis],
+                            self.workspace_upper[axis], "m"), "m"))
         step_translation = np.linalg.norm(
             p_WT - X_WT_previous.translation()) / dt
         step_rotation = (X_WT_previous.rotation().inverse()
@@ -234,63 +252,66 @@ class ArmSafetyLimits:
         The torque sent is the last safe one moved toward the request,
         clipped to the effort limits, by at most the rate limit.
         """
-        if not np.all(np.isfinite(tau)):
-            bad = int(np.flatnonzero(~np.isfinite(tau))[0])
+        finite = np.isfinite(tau)
+        if not np.all(finite):
+            bad = int(np.flatnonzero(~finite)[0])
             return (np.array(tau_previous), [Refusal(
                 "torque value", self.joint_names[bad], float(tau[bad]),
                 "finite values", "N m")])
-        refusals = []
-        for i, name in enumerate(self.joint_names):
-            if abs(tau[i]) > self.effort_max[i]:
-                refusals.append(Refusal("torque", name, float(tau[i]),
-                                        f"{self.effort_max[i]:.4f} N m",
-                                        "N m"))
-        target = np.clip(tau, -self.effort_max, self.effort_max)
-        max_step = self.config.max_torque_rate * dt
+        max_rate = self.config.max_torque_rate
+        over = np.abs(tau) > self.effort_max
         rate = np.abs(tau - tau_previous) / dt
-        for i, name in enumerate(self.joint_names):
-            if rate[i] > self.config.max_torque_rate * (1 + 1e-6):
-                refusals.append(Refusal(
-                    "torque rate", name, float(rate[i]),
-                    f"{self.config.max_torque_rate:.4f} N m/s", "N m/s"))
+        too_fast = rate > max_rate * (1 + 1e-6)
+        refusals = []
+        if np.any(over | too_fast):
+            n = self.num_joints
+            refusals += self._joint_refusals(
+                over, tau, "torque",
+                [f"{x:.4f} N m" for x in self.effort_max], "N m")
+            refusals += self._joint_refusals(
+                too_fast, rate, "torque rate",
+                [f"{max_rate:.4f} N m/s"] * n, "N m/s")
+        target = np.clip(tau, -self.effort_max, self.effort_max)
+        max_step = max_rate * dt
         sent = tau_previous + np.clip(target - tau_previous, -max_step,
                                       max_step)
         return sent, refusals
 
 
-@dc.dataclass
-class _LogState:
-    """Bookkeeping that keeps a run of identical refusals to few lines."""
+class _RefusalLog:
+    """Logs refusals at WARNING, at most one line a second per limit.
 
-    key: tuple = ()
-    run: int = 0
-    last_time: float = -np.inf
+    The first refusal of a (limit, joint) logs at once; later ones within
+    a second are counted and reported, with their peak value, on the next
+    line for that limit. This bookkeeping lives outside the Context: it
+    changes no output, only how often the log speaks.
+    """
 
+    def __init__(self):
+        self._last_time = {}  # (limit, where) -> time of its last line
+        self._suppressed = {}  # (limit, where) -> (count, peak value)
 
-def _log_refusal(log: _LogState, system_name: str, time: float,
-                 refusals, action: str) -> _LogState:
-    key = tuple((refusal.limit, refusal.where) for refusal in refusals)
-    new = copy.copy(log)
-    if key != log.key:
-        new.key, new.run, new.last_time = key, 1, time
-        _logger.warning(f"{system_name} refused the command at t={time:.3f}"
-                        f" s: {describe_refusals(refusals)}; {action}")
-        return new
-    new.run += 1
-    if time - log.last_time >= _REPEAT_LOG_INTERVAL:
-        new.last_time = time
-        _logger.warning(f"{system_name} still refusing at t={time:.3f} s "
-                        f"({new.run} periods in a row): "
-                        f"{describe_refusals(refusals)}; {action}")
-    return new
-
-
-def _log_accepting(log: _LogState, system_name: str,
-                   time: float) -> _LogState:
-    if log.key:
-        _logger.warning(f"{system_name} accepts commands again at "
-                        f"t={time:.3f} s after {log.run} refused periods")
-    return _LogState()
+    def report(self, system_name: str, time: float, refusals, action: str):
+        shown = []
+        for refusal in refusals:
+            key = (refusal.limit, refusal.where)
+            last = self._last_time.get(key)
+            if last is not None and time - last < _REPEAT_LOG_INTERVAL:
+                count, peak = self._suppressed.get(key, (0, 0.0))
+                self._suppressed[key] = (count + 1,
+                                         max(peak, abs(refusal.value)))
+                continue
+            text = refusal.describe()
+            count, peak = self._suppressed.pop(key, (0, 0.0))
+            if count:
+                text += (f" (and {count} similar refusals in the last "
+                         f"{time - last:.1f} s, peak {peak:.4f} "
+                         f"{refusal.unit})")
+            self._last_time[key] = time
+            shown.append(text)
+        if shown:
+            _logger.warning(f"{system_name} refused the command at "
+                            f"t={time:.3f} s: {'; '.join(shown)}; {action}")
 
 
 @dc.dataclass(frozen=True)
@@ -302,17 +323,6 @@ class CommandDecision:
     a: np.ndarray
     mode: int = FilterMode.PASS
     refusals: tuple = ()
-
-
-@dc.dataclass
-class CommandFilterState:
-    """The abstract state of the command filter."""
-
-    q_safe: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
-    heartbeat: float = np.nan
-    heartbeat_time: float = 0.0
-    refusal_count: int = 0
-    log: _LogState = dc.field(default_factory=_LogState)
 
 
 class CommandSafetyFilter(LeafSystem):
@@ -333,10 +343,12 @@ class CommandSafetyFilter(LeafSystem):
       - `mode` (1): a FilterMode value.
       - `decision` (abstract CommandDecision): the refusals, for tests.
 
-    The outputs feed through from the inputs (no delay); a periodic update
-    at `config.period` latches the last safe command, tracks the heartbeat,
-    counts and logs refusals. The step checks assume the outputs are read
-    on that period's grid, as the plant step and the command publisher do.
+    The outputs feed through from the inputs (no delay); a periodic
+    discrete update at `config.period` latches the last safe command,
+    tracks the heartbeat, counts and logs refusals. The step checks assume
+    the outputs are read on that period's grid, as the plant step and the
+    command publisher do. (Discrete state, not abstract: an unrestricted
+    update every millisecond would copy the whole diagram's state.)
     """
 
     def __init__(self, model: ArmControlModel,
@@ -344,6 +356,7 @@ class CommandSafetyFilter(LeafSystem):
         super().__init__()
         self._limits = ArmSafetyLimits(model, config)
         self._config = config
+        self._log = _RefusalLog()
         n = model.num_joints
         self._num_joints = n
         self._q = self.DeclareVectorInputPort("q_desired", n)
@@ -352,8 +365,10 @@ class CommandSafetyFilter(LeafSystem):
         self._state = self.DeclareVectorInputPort("state_estimated", 2 * n)
         self._heartbeat = self.DeclareVectorInputPort("heartbeat", 1)
         self._ready = self.DeclareVectorInputPort("robot_ready", 1)
-        self._state_index = self.DeclareAbstractState(
-            AbstractValue.Make(CommandFilterState()))
+        # State: [q_safe (n), heartbeat, the time it last changed, refused
+        # periods].
+        self._state_index = self.DeclareDiscreteState(
+            np.concatenate([np.zeros(n), [np.nan, 0.0, 0.0]]))
         zero = np.zeros(n)
         self._decision = self.DeclareAbstractOutputPort(
             "decision",
@@ -366,31 +381,31 @@ class CommandSafetyFilter(LeafSystem):
                 output.SetFromVector(getattr(
                     self._decision.Eval(context), field)))
         self.DeclareVectorOutputPort(
-            "refusal_count", 1, self._calc_refusal_count,
+            "refusal_count", 1, lambda context, output: output.SetAtIndex(
+                0, self._discrete(context)[n + 2]),
             prerequisites_of_calc={
-                self.abstract_state_ticket(self._state_index)})
+                self.discrete_state_ticket(self._state_index)})
         self.DeclareVectorOutputPort(
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0,
-                                                    self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0,
+                                                self._update)
         # The same handler on a forced trigger, for tests.
-        self.DeclareForcedUnrestrictedUpdateEvent(self._update)
+        self.DeclareForcedDiscreteUpdateEvent(self._update)
 
     def limits(self) -> ArmSafetyLimits:
         return self._limits
 
-    def _filter_state(self, context) -> CommandFilterState:
-        return context.get_abstract_state(self._state_index).get_value()
+    def _discrete(self, context) -> np.ndarray:
+        return context.get_discrete_state(self._state_index).get_value()
 
-    def _initialize(self, context, state):
-        new = copy.copy(self._filter_state(context))
-        new.q_safe = np.array(
-            self._state.Eval(context)[:self._num_joints])
-        new.heartbeat = np.nan
-        new.heartbeat_time = context.get_time()
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+    def _initialize(self, context, discrete_state):
+        x = np.array(self._discrete(context))
+        n = self._num_joints
+        x[:n] = self._state.Eval(context)[:n]
+        x[n], x[n + 1] = np.nan, context.get_time()
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector(x)
         return EventStatus.Succeeded()
 
     def _hold(self, q_hold: np.ndarray, q_measured: np.ndarray, mode: int,
@@ -398,9 +413,8 @@ class CommandSafetyFilter(LeafSystem):
         # A hold far from the measured position (the arm was pushed away,
         # or the hold dates from before the first valid measurement) would
         # itself be a large step: hold where the arm is instead.
-        if (q_hold.size != q_measured.size or np.any(
-                np.abs(q_hold - q_measured)
-                > self._config.max_position_deviation)):
+        if np.any(np.abs(q_hold - q_measured)
+                  > self._config.max_position_deviation):
             q_hold = q_measured
         zero = np.zeros(self._num_joints)
         return CommandDecision(np.array(q_hold), zero, zero, mode,
@@ -410,18 +424,19 @@ class CommandSafetyFilter(LeafSystem):
         output.set_value(self._decide(context))
 
     def _decide(self, context) -> CommandDecision:
-        filter_state = self._filter_state(context)
-        q_measured = np.array(self._state.Eval(context)[:self._num_joints])
-        q_safe = filter_state.q_safe
-        if q_safe.size != self._num_joints:
-            q_safe = q_measured
-        if self._ready.HasValue(context) and self._ready.Eval(context)[0] < 0.5:
+        n = self._num_joints
+        x = self._discrete(context)
+        q_safe = np.array(x[:n])
+        heartbeat_last, heartbeat_time = x[n], x[n + 1]
+        q_measured = np.array(self._state.Eval(context)[:n])
+        if (self._ready.HasValue(context)
+                and self._ready.Eval(context)[0] < 0.5):
             return self._hold(q_measured, q_measured, FilterMode.NOT_READY,
                               ())
         if self._heartbeat.HasValue(context):
             heartbeat = self._heartbeat.Eval(context)[0]
-            age = (0.0 if heartbeat != filter_state.heartbeat
-                   else context.get_time() - filter_state.heartbeat_time)
+            age = (0.0 if heartbeat != heartbeat_last
+                   else context.get_time() - heartbeat_time)
             if age > self._config.watchdog_timeout:
                 refusal = Refusal(
                     "heartbeat age (watchdog)", "upstream", age,
@@ -437,33 +452,27 @@ class CommandSafetyFilter(LeafSystem):
             return self._hold(q_safe, q_measured, FilterMode.REFUSED,
                               refusals)
         if not np.all(np.isfinite(a)):
-            a = np.zeros(self._num_joints)
+            a = np.zeros(n)
         return CommandDecision(q, v, a, FilterMode.PASS, ())
 
-    def _update(self, context, state):
+    def _update(self, context, discrete_state):
+        n = self._num_joints
         decision = self._decision.Eval(context)
-        old = self._filter_state(context)
-        new = copy.copy(old)
-        new.q_safe = np.array(decision.q)
+        x = np.array(self._discrete(context))
         now = context.get_time()
+        x[:n] = decision.q
         if self._heartbeat.HasValue(context):
             heartbeat = self._heartbeat.Eval(context)[0]
-            if heartbeat != old.heartbeat:
-                new.heartbeat, new.heartbeat_time = heartbeat, now
+            if heartbeat != x[n]:
+                x[n], x[n + 1] = heartbeat, now
         if decision.mode in (FilterMode.REFUSED, FilterMode.WATCHDOG):
-            new.refusal_count = old.refusal_count + 1
-            action = ("holding position" if decision.mode
-                      == FilterMode.WATCHDOG else
-                      "holding the last safe position")
-            new.log = _log_refusal(old.log, self.get_name(), now,
-                                   decision.refusals, action)
-        elif decision.mode == FilterMode.PASS:
-            new.log = _log_accepting(old.log, self.get_name(), now)
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+            x[n + 2] += 1
+            self._log.report(
+                self.get_name(), now, decision.refusals,
+                "holding position" if decision.mode == FilterMode.WATCHDOG
+                else "holding the last safe position")
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector(x)
         return EventStatus.Succeeded()
-
-    def _calc_refusal_count(self, context, output):
-        output.SetAtIndex(0, float(self._filter_state(context).refusal_count))
 
 
 @dc.dataclass(frozen=True)
@@ -475,23 +484,16 @@ class TorqueDecision:
     refusals: tuple = ()
 
 
-@dc.dataclass
-class TorqueFilterState:
-    """The abstract state of the torque filter."""
-
-    tau_safe: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
-    refusal_count: int = 0
-    log: _LogState = dc.field(default_factory=_LogState)
-
-
 class TorqueSafetyFilter(LeafSystem):
     """Keeps joint torques within the effort and torque-rate limits.
 
     Input ports: `actuation_requested` (n, the controller's torque),
     `robot_ready` (1, optional; see CommandSafetyFilter). Output ports:
     `actuation` (n), `refusal_count` (1), `mode` (1), `decision`
-    (abstract TorqueDecision). The output feeds through; a periodic update
-    at `config.period` latches the torque sent, counts and logs.
+    (abstract TorqueDecision). The output feeds through; a periodic
+    discrete update at `config.period` latches the torque sent, counts and
+    logs. Before the measurement is valid nothing is limited (nothing is
+    sent), so the first valid torque is not rate-limited from garbage.
     """
 
     def __init__(self, model: ArmControlModel,
@@ -499,12 +501,13 @@ class TorqueSafetyFilter(LeafSystem):
         super().__init__()
         self._limits = ArmSafetyLimits(model, config)
         self._config = config
+        self._log = _RefusalLog()
         n = model.num_joints
         self._num_joints = n
         self._request = self.DeclareVectorInputPort("actuation_requested", n)
         self._ready = self.DeclareVectorInputPort("robot_ready", 1)
-        self._state_index = self.DeclareAbstractState(
-            AbstractValue.Make(TorqueFilterState()))
+        # State: [tau_safe (n), refused periods].
+        self._state_index = self.DeclareDiscreteState(np.zeros(n + 1))
         self._decision = self.DeclareAbstractOutputPort(
             "decision", lambda: AbstractValue.Make(
                 TorqueDecision(np.zeros(n))), self._calc_decision)
@@ -512,19 +515,20 @@ class TorqueSafetyFilter(LeafSystem):
             "actuation", n, lambda context, output: output.SetFromVector(
                 self._decision.Eval(context).tau))
         self.DeclareVectorOutputPort(
-            "refusal_count", 1, self._calc_refusal_count,
+            "refusal_count", 1, lambda context, output: output.SetAtIndex(
+                0, self._discrete(context)[n]),
             prerequisites_of_calc={
-                self.abstract_state_ticket(self._state_index)})
+                self.discrete_state_ticket(self._state_index)})
         self.DeclareVectorOutputPort(
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0,
-                                                    self._update)
-        self.DeclareForcedUnrestrictedUpdateEvent(self._update)
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0,
+                                                self._update)
+        self.DeclareForcedDiscreteUpdateEvent(self._update)
 
-    def _filter_state(self, context) -> TorqueFilterState:
-        return context.get_abstract_state(self._state_index).get_value()
+    def _discrete(self, context) -> np.ndarray:
+        return context.get_discrete_state(self._state_index).get_value()
 
     def _clipped_request(self, context) -> np.ndarray:
         tau = np.array(self._request.Eval(context))
@@ -532,49 +536,40 @@ class TorqueSafetyFilter(LeafSystem):
         return np.clip(tau, -self._limits.effort_max,
                        self._limits.effort_max)
 
-    def _initialize(self, context, state):
+    def _initialize(self, context, discrete_state):
         # Start from the first request, so that the holding torque at t = 0
         # (gravity, in simulation) is not ramped up from zero.
-        new = copy.copy(self._filter_state(context))
-        new.tau_safe = self._clipped_request(context)
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        x = np.array(self._discrete(context))
+        x[:self._num_joints] = self._clipped_request(context)
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector(x)
         return EventStatus.Succeeded()
 
     def _calc_decision(self, context, output):
-        filter_state = self._filter_state(context)
-        if (filter_state.tau_safe.size != self._num_joints
-                or (self._ready.HasValue(context)
-                    and self._ready.Eval(context)[0] < 0.5)):
-            # Nothing is sent before the measurement is valid; the first
-            # valid torque is latched without a rate limit from garbage.
+        if (self._ready.HasValue(context)
+                and self._ready.Eval(context)[0] < 0.5):
             output.set_value(TorqueDecision(self._clipped_request(context),
                                             FilterMode.NOT_READY))
             return
+        tau_safe = np.array(self._discrete(context)[:self._num_joints])
         tau, refusals = self._limits.limit_torque(
-            np.array(self._request.Eval(context)), filter_state.tau_safe,
+            np.array(self._request.Eval(context)), tau_safe,
             self._config.period)
         mode = FilterMode.REFUSED if refusals else FilterMode.PASS
         output.set_value(TorqueDecision(tau, mode, tuple(refusals)))
 
-    def _update(self, context, state):
+    def _update(self, context, discrete_state):
+        n = self._num_joints
         decision = self._decision.Eval(context)
-        old = self._filter_state(context)
-        new = copy.copy(old)
-        new.tau_safe = np.array(decision.tau)
-        now = context.get_time()
+        x = np.array(self._discrete(context))
+        x[:n] = decision.tau
         if decision.mode == FilterMode.REFUSED:
-            new.refusal_count = old.refusal_count + 1
-            new.log = _log_refusal(
-                old.log, self.get_name(), now, decision.refusals,
+            x[n] += 1
+            self._log.report(
+                self.get_name(), context.get_time(), decision.refusals,
                 "sending the last safe torque moved toward the request "
                 "within the limits")
-        elif decision.mode == FilterMode.PASS:
-            new.log = _log_accepting(old.log, self.get_name(), now)
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector(x)
         return EventStatus.Succeeded()
-
-    def _calc_refusal_count(self, context, output):
-        output.SetAtIndex(0, float(self._filter_state(context).refusal_count))
 
 
 class TrackingHeartbeat(LeafSystem):

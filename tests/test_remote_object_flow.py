@@ -145,7 +145,8 @@ def test_intrinsics_are_scaled_to_the_video_grid(service, client):
                            conditioning_observation=make_observation(128, 96))
     for route in ("depth_job", "flow_job"):
         (request,) = service.requests_to(route)
-        assert request.body["intrinsics"] == [60.0, 60.0, 32.0, 24.0]
+        # Pixel centres scale as (c + 0.5) s - 0.5 (CameraIntrinsics).
+        assert request.body["intrinsics"] == [60.0, 60.0, 31.75, 23.75]
 
 
 def test_one_service_run_serves_all_three_roles(service, client):

@@ -352,12 +352,20 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
         return None
     size = np.asarray(size, dtype=float)
     observed = centroid(mask)
+    crop = _Crop(mask, occluders, margin_px=4)
+    if xy0 is not None:
+        # A start whose silhouette misses the window cannot be refined.
+        start_uv = camera.project([[xy0[0], xy0[1],
+                                    bottom_z + size[2] / 2]])[0]
+        window = min(crop.shape) / crop.k / 2
+        if not np.all(np.isfinite(start_uv)) or np.linalg.norm(
+                start_uv - observed) > window:
+            xy0 = None
     if xy0 is None:
         p = camera.ray_plane(observed, bottom_z + size[2] / 2)
         if p is None:
             return None
         xy0 = p[:2]
-    crop = _Crop(mask, occluders, margin_px=4)
 
     def render(xy, yaw):
         uv = camera.project(box_corners_W(xy, yaw, bottom_z, size))
@@ -664,10 +672,12 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
                 kind, colour, merged,
                 np.concatenate(merged_points) if merged_points else None))
 
+    name_masks = {f"{c.kind}_{c.colour}": c.mask for c in candidates}
+    context = _OcclusionContext(name_masks, hand, camera)
     objects = {}
     # Bins first: they are supports.
     for candidate in [c for c in candidates if c.kind == "bin"]:
-        found = _fit_bin(candidate, masks, hand, camera, use_depth, config)
+        found = _fit_bin(candidate, context, use_depth, config)
         if found is not None:
             objects[found.name] = found
             if use_depth and candidate.colour in config.block_colours:
@@ -676,29 +686,23 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
                 if inner is not None and inner.name not in objects:
                     objects[inner.name] = inner
     block_candidates = [c for c in candidates if c.kind == "block"]
-    # Lowest first, so supports are known before what rests on them.
     if use_depth:
+        # Lowest first, so supports are known before what rests on them.
         for candidate in block_candidates:
             candidate.top = float(np.percentile(candidate.points[:, 2], 90)) \
                 if candidate.points is not None and len(candidate.points) \
                 else math.nan
         block_candidates.sort(key=lambda c: (math.isnan(c.top), c.top))
         for candidate in block_candidates:
-            found = _fit_block_depth(candidate, masks, hand, camera, objects,
-                                     config)
+            found = _fit_block_depth(candidate, context, objects, config)
             if found is not None:
                 objects[found.name] = found
     else:
-        fitted = _fit_blocks_2d(block_candidates, masks, hand, camera,
-                                objects, prior, config)
-        objects.update(fitted)
-    object_masks = {}
-    for candidate in candidates:
-        name = f"{candidate.kind}_{candidate.colour}"
-        if name in objects:
-            object_masks[name] = candidate.mask
+        objects.update(_fit_blocks_2d(block_candidates, context, objects,
+                                      prior, config))
+    object_masks = {n: m for n, m in name_masks.items() if n in objects}
     if camera is not None:
-        objects = _refine_by_depth_order(objects, object_masks, hand, camera)
+        objects = _refine_by_depth_order(objects, context)
     objects = _with_relations(objects, config)
     return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
                       image_size=(width, height), masks=object_masks,
@@ -746,23 +750,63 @@ def _classify(region, colour, camera, depth, use_depth, config,
     return ("bin" if region.sum() > 3.0 * area else "block"), points
 
 
-def _occluders_for(name, masks, hand, colour, objects_colour_kind=None):
-    occluders = {f"{c}": m for c, m in masks.items() if c != colour}
-    if hand is not None and hand.any():
-        occluders["hand"] = hand
-    return occluders
+class _OcclusionContext:
+    """What may hide an object in one image: the masks of the objects and
+    of the hand, ordered by their distance from the camera."""
+
+    def __init__(self, name_masks: dict, hand, camera):
+        self.masks = name_masks
+        self.hand = hand if hand is not None and hand.any() else None
+        self.camera = camera
+        self._fronts = {}
+
+    def bin_front(self, bin_object) -> np.ndarray:
+        key = (bin_object.name, tuple(np.round(bin_object.xy, 4)))
+        if key not in self._fronts:
+            mask = self.masks[bin_object.name]
+            self._fronts[key] = mask & _bin_front_region(
+                bin_object, self.camera, mask.shape)
+        return self._fronts[key]
+
+    def in_front_of(self, name: str, kind: str, centre_W, known: dict
+                    ) -> dict:
+        """Occluder masks for an object of `kind` centred at centre_W:
+        known objects nearer the camera, the camera-facing walls of a bin
+        it is inside, and the hand. Objects it rests on are behind it."""
+        camera = self.camera
+        distance = float(np.linalg.norm(np.asarray(centre_W)
+                                        - camera.position_W))
+        xy = np.asarray(centre_W)[:2]
+        occluders = {}
+        for other_name, other in known.items():
+            if other_name == name or other_name not in self.masks \
+                    or not np.all(np.isfinite(other.position_W)):
+                continue
+            other_distance = _camera_distance(other, camera)
+            if other.kind == "bin":
+                if kind == "block" and _inside_bin(xy, other, margin=0.01):
+                    occluders[other_name] = self.bin_front(other)
+                elif other_distance < distance:
+                    occluders[other_name] = self.masks[other_name]
+            elif other_distance < distance + (0.04 if kind == "bin"
+                                              else 0.0):
+                occluders[other_name] = self.masks[other_name]
+        if self.hand is not None:
+            occluders["hand"] = self.hand
+        return occluders
+
+    def all_others(self, name: str) -> dict:
+        """Every other object and the hand (before poses are known)."""
+        occluders = {n: m for n, m in self.masks.items() if n != name}
+        if self.hand is not None:
+            occluders["hand"] = self.hand
+        return occluders
 
 
-def _name_occluders(hidden_by: dict, colour_names: dict) -> tuple:
-    names = []
-    for key in sorted(hidden_by, key=lambda k: -hidden_by[k]):
-        names.extend(colour_names.get(key, [key]))
-    return tuple(dict.fromkeys(names))
-
-
-def _fit_bin(candidate, masks, hand, camera, use_depth, config):
+def _fit_bin(candidate, context, use_depth, config):
     name = f"bin_{candidate.colour}"
     size = _bin_size(config)
+    camera = context.camera
     truncated = _touches_border(candidate.mask)
     observed = centroid(candidate.mask)
     if camera is None:
@@ -771,16 +815,15 @@ def _fit_bin(candidate, masks, hand, camera, use_depth, config):
                                pixel_centroid=tuple(observed),
                                mask_area=int(candidate.mask.sum()),
                                truncated=truncated)
-    occluders = _occluders_for(name, masks, hand, candidate.colour)
-    xy0, yaw0 = None, None
+    xy0 = None
     from_depth = False
     if use_depth and candidate.points is not None and len(candidate.points):
         walls = candidate.points[candidate.points[:, 2] > 0.5 * size[2]]
         points = walls if len(walls) >= 10 else candidate.points
-        xy0, _, yaw0 = _footprint(points[:, :2])
+        xy0, _, _ = _footprint(points[:, :2])
         from_depth = True
-    fit = fit_box(candidate.mask, occluders, camera, size, TABLE_Z, xy0,
-                  yaw_step_deg=15.0)
+    fit = fit_box(candidate.mask, context.all_others(name), camera, size,
+                  TABLE_Z, xy0, yaw_step_deg=15.0)
     if fit is None:
         return None
     return PerceivedObject(
@@ -846,70 +889,78 @@ def _inside_bin(xy, bin_object, margin: float = 0.0) -> bool:
     return abs(x) < half and abs(y) < half
 
 
-def _fit_block_depth(candidate, masks, hand, camera, objects, config):
-    name = f"block_{candidate.colour}"
+def _fit_block_at(candidate, context, known, bottom, config, xy0=None):
+    """A block fit at one bottom height, with what is in front of it there
+    as occluders."""
     size = _block_size(config)
-    observed = centroid(candidate.mask)
-    occluders = _occluders_for(name, masks, hand, candidate.colour)
+    name = f"block_{candidate.colour}"
+    camera = context.camera
+    centre_z = bottom + size[2] / 2
+    if xy0 is None:
+        p = camera.ray_plane(centroid(candidate.mask), centre_z)
+        if p is None:
+            return None
+        xy0 = p[:2]
+    occluders = context.in_front_of(name, "block", [xy0[0], xy0[1],
+                                                    centre_z], known)
+    return fit_box(candidate.mask, occluders, camera, size, bottom, xy0)
+
+
+def _fit_block_depth(candidate, context, objects, config):
+    name = f"block_{candidate.colour}"
     top = getattr(candidate, "top", math.nan)
     if math.isnan(top):
-        return _fit_blocks_2d([candidate], masks, hand, camera, objects,
-                              None, config).get(name)
+        return _fit_blocks_2d([candidate], context, objects, None,
+                              config).get(name)
     bottom = top - config.block_size
     # The block's xy at its measured height, then the surfaces under it.
-    first = fit_box(candidate.mask, occluders, camera, size, bottom)
+    first = _fit_block_at(candidate, context, objects, bottom, config)
     if first is None:
         return None
     levels = [(z, n) for z, n in _support_levels(first.xy, objects, config,
                                                  exclude=name)
               if abs(z - bottom) <= config.support_snap]
+    fit = first
     if levels:
         bottom = min(levels, key=lambda level: abs(level[0] - bottom))[0]
-        fit = fit_box(candidate.mask, occluders, camera, size, bottom,
-                      first.xy)
-    else:
-        fit = first
-    return _block_object(candidate, fit, bottom, size, config, masks,
-                         from_depth=True)
+        fit = _fit_block_at(candidate, context, objects, bottom, config,
+                            first.xy) or first
+    return _block_object(candidate, fit, bottom, config, from_depth=True)
 
 
-def _block_object(candidate, fit, bottom, size, config, masks, *,
-                  from_depth):
-    colour_names = {c: [f"block_{c}"] + ([f"bin_{c}"] if c in
-                                         config.bin_colours else [])
-                    for c in masks}
+def _block_object(candidate, fit, bottom, config, *, from_depth):
     return PerceivedObject(
         f"block_{candidate.colour}", "block", candidate.colour,
         np.array([fit.xy[0], fit.xy[1], bottom + config.block_size / 2]),
-        fit.yaw, size, visible_fraction=fit.visible_fraction,
-        occluded_by=_name_occluders(fit.hidden_by, colour_names),
+        fit.yaw, _block_size(config), visible_fraction=fit.visible_fraction,
+        occluded_by=tuple(sorted(fit.hidden_by,
+                                 key=lambda k: -fit.hidden_by[k])),
         truncated=_touches_border(candidate.mask),
         pixel_centroid=tuple(centroid(candidate.mask)),
         mask_area=int(candidate.mask.sum()), fit_iou=fit.iou,
         from_depth=from_depth)
 
 
-def _prior_still(candidate, prior: SceneGraph | None, camera, masks, hand,
-                 config):
-    """The prior object this candidate is, if it has not moved."""
+def _prior_still(candidate, prior: SceneGraph | None, context, config):
+    """The prior object this candidate is, if it has not moved: its fit at
+    the prior height lands within 1 cm of the prior pose."""
     if prior is None:
         return None
     known = prior.get(f"{candidate.kind}_{candidate.colour}")
     if known is None or not np.all(np.isfinite(known.position_W)):
         return None
-    occluders = _occluders_for(known.name, masks, hand, candidate.colour)
-    fit = fit_box(candidate.mask, occluders, camera, known.size,
-                  known.bottom_z, known.xy)
+    fit = _fit_block_at(candidate, context, prior.objects, known.bottom_z,
+                        config, known.xy)
     if fit is None or np.linalg.norm(fit.xy - known.xy) > 0.01:
         return None
     return fit, known
 
 
-def _fit_blocks_2d(block_candidates, masks, hand, camera, objects, prior,
-                   config):
+def _fit_blocks_2d(block_candidates, context, objects, prior, config):
     """Block poses without depth: every support hypothesis is fitted and the
     best supported one is kept (see the module docstring)."""
     size = _block_size(config)
+    camera = context.camera
     results = {}
     if camera is None:
         for candidate in block_candidates:
@@ -922,24 +973,27 @@ def _fit_blocks_2d(block_candidates, masks, hand, camera, objects, prior,
         return results
     pending = []
     for candidate in block_candidates:
-        still = _prior_still(candidate, prior, camera, masks, hand, config)
+        still = _prior_still(candidate, prior, context, config)
         if still is not None:
             fit, known = still
-            results[known.name] = _block_object(
-                candidate, fit, known.bottom_z, size, config, masks,
-                from_depth=False)
+            results[known.name] = _block_object(candidate, fit,
+                                                known.bottom_z, config,
+                                                from_depth=False)
         else:
             pending.append(candidate)
     # Lowest in the world first: approximate by the image (lower rows are
-    # nearer or lower); repeat so that a block's supporter is known.
+    # nearer or lower); twice, so that a block's supporter is known.
     pending.sort(key=lambda c: -centroid(c.mask)[1])
-    for _ in range(2):
+    for _ in range(2 if len(pending) > 1 else 1):
         for candidate in pending:
             name = f"block_{candidate.colour}"
-            occluders = _occluders_for(name, masks, hand, candidate.colour)
             known = dict(objects)
+            if prior is not None:
+                for prior_name, prior_object in prior.objects.items():
+                    if prior_name not in known and prior_name in \
+                            context.masks and prior_name != name:
+                        known.setdefault(prior_name, prior_object)
             known.update({n: o for n, o in results.items() if n != name})
-            best = None
             heights = {round(TABLE_Z, 4): SUPPORT_TABLE}
             for other_name, other in known.items():
                 if not np.all(np.isfinite(other.position_W)):
@@ -948,9 +1002,10 @@ def _fit_blocks_2d(block_candidates, masks, hand, camera, objects, prior,
                     heights.setdefault(round(BIN_FLOOR, 4), other_name)
                 else:
                     heights.setdefault(round(other.top_z, 4), other_name)
+            best = None
             for bottom in sorted(heights):
-                fit = fit_box(candidate.mask, occluders, camera, size,
-                              bottom)
+                fit = _fit_block_at(candidate, context, known, bottom,
+                                    config)
                 if fit is None:
                     continue
                 supporters = [n for z, n in _support_levels(
@@ -964,14 +1019,14 @@ def _fit_blocks_2d(block_candidates, masks, hand, camera, objects, prior,
                 if best is None or score > best[0]:
                     best = (score, fit, bottom)
             if best is None:
-                fit = fit_box(candidate.mask, occluders, camera, size,
-                              TABLE_Z)
+                fit = _fit_block_at(candidate, context, known, TABLE_Z,
+                                    config)
                 if fit is None:
                     continue
                 best = (fit.iou, fit, TABLE_Z)
             _, fit, bottom = best
-            results[name] = _block_object(candidate, fit, bottom, size,
-                                          config, masks, from_depth=False)
+            results[name] = _block_object(candidate, fit, bottom, config,
+                                          from_depth=False)
     return results
 
 
@@ -1019,34 +1074,17 @@ def _camera_distance(obj, camera) -> float:
     return float(np.linalg.norm(obj.position_W - camera.position_W))
 
 
-def _refine_by_depth_order(objects: dict, masks: dict, hand, camera) -> dict:
-    """Refits every object with only what is in front of it as occluders:
-    blocks nearer the camera, the camera-facing walls of bins, the hand."""
+def _refine_by_depth_order(objects: dict, context) -> dict:
+    """Refits every object with only what is in front of it as occluders
+    (`_OcclusionContext.in_front_of`), keeping its height."""
     placed = {n: o for n, o in objects.items()
-              if n in masks and np.all(np.isfinite(o.position_W))}
-    fronts = {n: masks[n] & _bin_front_region(o, camera, masks[n].shape)
-              for n, o in placed.items() if o.kind == "bin"}
+              if n in context.masks and np.all(np.isfinite(o.position_W))}
     result = dict(objects)
     for name, obj in placed.items():
-        distance = _camera_distance(obj, camera)
-        occluders = {}
-        for other_name, other in placed.items():
-            if other_name == name:
-                continue
-            other_distance = _camera_distance(other, camera)
-            if other.kind == "bin":
-                if obj.kind == "block" and _inside_bin(obj.xy, other,
-                                                       margin=0.01):
-                    occluders[other_name] = fronts[other_name]
-                elif other_distance < distance:
-                    occluders[other_name] = masks[other_name]
-            elif other_distance < distance + (0.04 if obj.kind == "bin"
-                                              else 0.0):
-                occluders[other_name] = masks[other_name]
-        if hand is not None and hand.any():
-            occluders["hand"] = hand
-        fit = fit_box(masks[name], occluders, camera, obj.size, obj.bottom_z,
-                      obj.xy)
+        occluders = context.in_front_of(name, obj.kind, obj.position_W,
+                                        placed)
+        fit = fit_box(context.masks[name], occluders, context.camera,
+                      obj.size, obj.bottom_z, obj.xy)
         if fit is None:
             continue
         result[name] = dc.replace(

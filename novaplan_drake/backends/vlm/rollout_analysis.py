@@ -1,0 +1,332 @@
+"""Judging an imagined rollout from its own frames, for the embedded VLM.
+
+A generated video has no depth for the VLM (its hidden channels are for
+embedded perception only, DESIGN.md section 5), so a rollout is judged from
+its pixels with the camera model of the frame it was conditioned on and the
+scene graph perceived there (with depth):
+
+- motion per object: an object is displaced in frame k when at least a
+  quarter of its frame-0 area (and 3 pixels) of its colour lies outside its
+  dilated frame-0 mask. A hand that covers an object removes pixels but
+  adds none, so occlusion is not motion. Objects of one colour (a block and
+  its bin) are told apart by the bin's frame-0 region.
+- correct_object_moved: the track object is displaced at some frame and no
+  other object is (1.0); other objects moved too (0.3); the track object
+  never moved (0.0).
+- physically_plausible (no telekinesis): in every frame where the track
+  object moves (its position changes from the frame before, including the
+  onset), the skin-coloured hand is within `contact_px` of the object's
+  pixels in that frame or the one before; the score is the fraction of such
+  frames, halved if the object shakes after it came to rest.
+- flow_matches_action: the direction and length of the object's image
+  displacement against those from its start to the projected sub-goal pose
+  (cosine times a length ratio), halved when a carried object dips below
+  the straight path (through the support).
+- final_frame_matches_subgoal: the last frame is perceived (2D, support
+  hypotheses, the conditioning frame's scene graph as prior); the score is
+  exp(-(e / tolerance)^2) for the placement error e against the sub-goal
+  pose, times 0.2 if the object rests on something other than the target.
+
+success needs every criterion at or above `success_min` (flow at half of
+it); score = 0.3 + 0.7 * mean on success and 0.2 * mean otherwise, so a
+failed rollout never outranks a successful one (NovaPlan's rule).
+"""
+
+import dataclasses as dc
+import math
+
+import cv2
+import numpy as np
+
+from novaplan_drake.backends.vlm.scene_graph import (
+    BIN_FLOOR,
+    CameraModel,
+    SceneGraph,
+    box_corners_W,
+    colour_masks,
+    mask_distance,
+    perceive,
+    skin_mask,
+)
+from novaplan_drake.backends.vlm.task_state import SIDE_DIRECTIONS
+from novaplan_drake.types import Action
+
+
+@dc.dataclass
+class RolloutJudgeConfig:
+    """Thresholds of the rollout judge."""
+
+    # Displaced: this fraction of the frame-0 area lies outside the
+    # dilated frame-0 mask.
+    displaced_fraction: float = 0.25
+    # Contact: hand pixels within this many block widths of the object.
+    contact_block_fraction: float = 0.35
+    # Placement error scale of final_frame_matches_subgoal (m).
+    placement_tolerance: float = 0.012
+    # Every criterion at or above this for success (flow: half of it).
+    success_min: float = 0.5
+
+
+@dc.dataclass(frozen=True)
+class RolloutVerdict:
+    """What the judge saw in one rollout."""
+
+    success: bool
+    score: float
+    criteria: dict  # ROLLOUT_CRITERIA -> [0, 1]
+    reason: str
+    moved_objects: tuple = ()
+    onset_frame: int | None = None
+
+
+def expected_goal(action: Action, scene: SceneGraph):
+    """(xy, bottom height) where the action puts its object, from the
+    scene graph; None when the action does not fix a place."""
+    obj = scene.get(action.track_object)
+    target = scene.get(action.target) if action.target else None
+    if obj is None or target is None or not np.all(
+            np.isfinite(target.position_W)):
+        return None
+    relation = action.relation or "on"
+    if target.kind == "bin" and relation in ("on", "in", "inside"):
+        return target.xy.copy(), BIN_FLOOR
+    if relation in ("on",):
+        return target.xy.copy(), target.top_z
+    if relation in ("in", "inside"):
+        return target.xy.copy(), target.bottom_z
+    if relation in SIDE_DIRECTIONS:
+        gap = float(target.size[:2].max() / 2 + obj.size[:2].max() / 2
+                    + 0.02)
+        return (target.xy + gap * np.asarray(SIDE_DIRECTIONS[relation]),
+                target.bottom_z)
+    return None
+
+
+def _projected_centroid(camera, xy, bottom, size, yaw=0.0):
+    uv = camera.project(box_corners_W(xy, yaw, bottom, size))
+    if not np.all(np.isfinite(uv)):
+        return None
+    hull = cv2.convexHull(uv.astype(np.float32))
+    moments = cv2.moments(hull)
+    if moments["m00"] <= 0:
+        return uv.mean(axis=0)
+    return np.array([moments["m10"] / moments["m00"],
+                     moments["m01"] / moments["m00"]])
+
+
+def _object_masks(frames, scene: SceneGraph, names, camera):
+    """Per frame, per object: its colour pixels (a same-colour bin keeps the
+    pixels inside its projected box, the block the rest)."""
+    colours = sorted({scene.get(n).colour for n in names})
+    per_frame = []
+    hands = []
+    bin_regions = {}
+    shape = frames.shape[1:3]
+    for name in names:
+        obj = scene.get(name)
+        if obj.kind == "bin":
+            region = np.zeros(shape, np.uint8)
+            uv = camera.project(box_corners_W(obj.xy, obj.yaw, obj.bottom_z,
+                                              obj.size + 0.01))
+            if np.all(np.isfinite(uv)):
+                hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+                cv2.fillConvexPoly(region, hull, 1, shift=4)
+            bin_regions[name] = region.astype(bool)
+    for k, frame in enumerate(frames):
+        hsv = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2HSV)
+        masks = colour_masks(frame, colours, hsv=hsv)
+        hand = skin_mask(frame, hsv=hsv)
+        for m in masks.values():
+            hand &= ~m
+        hands.append(hand)
+        objects = {}
+        for name in names:
+            obj = scene.get(name)
+            colour_mask = masks[obj.colour]
+            same_colour_bin = next(
+                (n for n in names if n != name and scene.get(n).colour
+                 == obj.colour and scene.get(n).kind == "bin"), None)
+            if obj.kind == "bin":
+                objects[name] = colour_mask & bin_regions[name]
+            elif same_colour_bin is not None and same_colour_bin in \
+                    bin_regions:
+                objects[name] = colour_mask & ~bin_regions[same_colour_bin]
+            else:
+                objects[name] = colour_mask
+        per_frame.append(objects)
+    return per_frame, hands
+
+
+def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
+                  config: RolloutJudgeConfig | None = None
+                  ) -> RolloutVerdict:
+    """Scores one rollout (T x H x W x 3) of `action` from its frames.
+
+    `scene` is the scene graph of the conditioning frame (with its camera);
+    see the module docstring for the criteria.
+    """
+    from novaplan_drake.backends.vlm.protocol import ROLLOUT_CRITERIA
+    config = config or RolloutJudgeConfig()
+    frames = np.asarray(frames)
+    T, height, width = frames.shape[:3]
+    track = action.track_object
+    if scene.camera is None:
+        raise ValueError("judge_rollout: the scene graph has no camera")
+    camera = scene.camera.scaled_to(width, height)
+    names = [n for n in scene.names()
+             if np.all(np.isfinite(scene.get(n).position_W))]
+    if track not in names:
+        criteria = dict.fromkeys(ROLLOUT_CRITERIA, 0.0)
+        return RolloutVerdict(False, 0.0, criteria,
+                              f"the {track} is not in view in the current "
+                              f"scene")
+    masks, hands = _object_masks(frames, scene, names, camera)
+    track_obj = scene.get(track)
+    block_px = max(2.0, track_obj.size[0] / camera.metres_per_pixel(
+        track_obj.position_W))
+    radius = max(1, int(round(0.15 * block_px)))
+    kernel = np.ones((2 * radius + 1,) * 2, np.uint8)
+
+    displaced = {}
+    for name in names:
+        first = masks[0][name]
+        area = max(int(first.sum()), 1)
+        grown = cv2.dilate(first.astype(np.uint8), kernel) > 0
+        flags = np.zeros(T, bool)
+        for k in range(1, T):
+            outside = int((masks[k][name] & ~grown).sum())
+            flags[k] = outside >= max(3, config.displaced_fraction * area)
+        displaced[name] = flags
+    moved = tuple(n for n in names if displaced[n].any())
+    others = tuple(n for n in moved if n != track)
+
+    # correct_object_moved
+    if track not in moved:
+        correct = 0.0
+    elif others:
+        correct = 0.3
+    else:
+        correct = 1.0
+
+    # physically_plausible: contact whenever the track object moves.
+    contact_px = max(2.0, config.contact_block_fraction * block_px)
+    centroids = []
+    for k in range(T):
+        m = masks[k][track]
+        centroids.append(np.array([np.nonzero(m)[1].mean(),
+                                   np.nonzero(m)[0].mean()])
+                         if m.any() else None)
+    onset = int(np.argmax(displaced[track])) if track in moved else None
+    moving_frames = []
+    if onset is not None:
+        moving_frames.append(onset)
+        for k in range(onset + 1, T):
+            a, b = centroids[k - 1], centroids[k]
+            if a is not None and b is not None and np.linalg.norm(b - a) > \
+                    0.2 * block_px:
+                moving_frames.append(k)
+    contacts = []
+    for k in moving_frames:
+        # The hand touches the object in the frame it moves, or in the
+        # frame before (where it pushes off from).
+        contacts.append(
+            mask_distance(hands[k], masks[k][track]) <= contact_px
+            or mask_distance(hands[k - 1], masks[k - 1][track])
+            <= contact_px)
+    plausible = float(np.mean(contacts)) if contacts else 0.0
+    rest = [c for c in centroids[-max(2, T // 5):] if c is not None]
+    shaking = len(rest) >= 2 and float(np.std(np.array(rest), axis=0).max()) \
+        > 0.12 * block_px
+    if shaking:
+        plausible *= 0.5
+
+    # flow_matches_action and final_frame_matches_subgoal
+    goal = expected_goal(action, scene)
+    start_c, final_c = centroids[0], centroids[-1]
+    flow = 0.0
+    final_score = 0.0
+    final_note = ""
+    if goal is not None and start_c is not None and final_c is not None \
+            and onset is not None:
+        goal_c = _projected_centroid(camera, goal[0], goal[1],
+                                     track_obj.size, track_obj.yaw)
+        start_pred = _projected_centroid(camera, track_obj.xy,
+                                         track_obj.bottom_z, track_obj.size,
+                                         track_obj.yaw)
+        if goal_c is not None and start_pred is not None:
+            expected = goal_c - start_pred
+            observed = final_c - start_c
+            norms = np.linalg.norm(expected) * np.linalg.norm(observed)
+            cosine = float(expected @ observed / norms) if norms > 0 else 0.0
+            lengths = sorted([np.linalg.norm(expected),
+                              np.linalg.norm(observed)])
+            ratio = lengths[0] / lengths[1] if lengths[1] > 0 else 0.0
+            flow = max(0.0, cosine) * (0.5 + 0.5 * ratio)
+            # A carried object should pass above the straight path.
+            path = [c for c in centroids[onset:-1] if c is not None]
+            if action.verb == "pick_place" and len(path) >= 3:
+                line = final_c - start_c
+                normal = np.array([line[1], -line[0]])
+                if np.linalg.norm(normal) > 0:
+                    normal /= np.linalg.norm(normal)
+                    if normal[1] > 0:
+                        normal = -normal  # points up in the image
+                    dips = [float((c - start_c) @ normal) for c in path]
+                    if min(dips) < -0.5 * block_px:
+                        flow *= 0.5
+        final_score, final_note = _final_placement(
+            frames[-1], scene, action, goal, config)
+    elif onset is not None and goal is None:
+        flow = 0.5  # no place to compare with
+        final_score, final_note = 0.5, "the sub-goal fixes no place"
+
+    criteria = {"correct_object_moved": round(correct, 4),
+                "physically_plausible": round(plausible, 4),
+                "flow_matches_action": round(float(np.clip(flow, 0, 1)), 4),
+                "final_frame_matches_subgoal": round(float(np.clip(
+                    final_score, 0, 1)), 4)}
+    floor = config.success_min
+    success = (criteria["correct_object_moved"] >= floor
+               and criteria["physically_plausible"] >= floor
+               and criteria["final_frame_matches_subgoal"] >= floor
+               and criteria["flow_matches_action"] >= floor / 2)
+    mean = float(np.mean(list(criteria.values())))
+    score = 0.3 + 0.7 * mean if success else 0.2 * mean
+    notes = []
+    if track not in moved:
+        notes.append(f"the {track} does not move")
+    if others:
+        notes.append(f"other objects move: {', '.join(others)}")
+    if onset is not None and plausible < 1.0:
+        notes.append(f"the hand touches the {track} in "
+                     f"{sum(contacts)} of {len(contacts)} frames where it "
+                     f"moves" + (" (telekinesis)" if plausible < floor
+                                 else ""))
+    if shaking:
+        notes.append("the object shakes after it is put down")
+    if final_note:
+        notes.append(final_note)
+    reason = "; ".join(notes) if notes else "clean rollout"
+    return RolloutVerdict(bool(success), float(round(score, 4)), criteria,
+                          reason[:500], moved, onset)
+
+
+def _final_placement(frame, scene, action, goal, config):
+    """(score, note) of the last frame against the sub-goal pose."""
+    height, width = frame.shape[:2]
+    final = perceive(frame, scene.camera.scaled_to(width, height),
+                     prior=scene)
+    obj = final.get(action.track_object)
+    if obj is None or not np.all(np.isfinite(obj.position_W)):
+        return 0.0, f"the {action.track_object} is not found in the last " \
+                    f"frame"
+    xy, bottom = goal
+    error = float(np.linalg.norm(obj.xy - xy))
+    level = abs(obj.bottom_z - bottom)
+    score = math.exp(-(error / config.placement_tolerance) ** 2)
+    note = (f"final placement {1000 * error:.0f} mm from the sub-goal "
+            f"pose")
+    if level > 0.015:
+        score *= 0.2
+        note += (f", at the wrong height (resting on {obj.support})")
+    return score, note

@@ -1,0 +1,1812 @@
+"""Geometric grounding: a reference video becomes robot motion.
+
+`FlowGrounding` is the LeafSystem of the grounding stage (shared/DESIGN.md
+sections 2 and 6): it reads the planner's `reference_video` (the chosen
+rollout, its action, the real RGB-D observation it was conditioned on, with
+the camera pose X_WC, and the grounding mode) and writes `grounded_motion`,
+the end-effector path X_WE(t) with a gripper schedule, or a rejection with
+its reason. The work is `ground_reference_video(reference, backends,
+config)`, a function of its inputs (and of the perception backends); the
+system only caches its answer per reference.
+
+The pipeline, stage by stage (each a plain function below):
+
+1. Depth. The depth backend's per-frame depth of the video; relative depth
+   is calibrated to metres on frame 0 against the observation's sensor
+   depth by the affine RANSAC fit D = s D_gen + b (grounding/depth.py),
+   leaving out the hand and any pixel where frame 0 disagrees with the
+   observation's image.
+2. Object flow. The segmenter's mask of `action.track_object`, query
+   points in its eroded frame-0 mask, 2D tracks from the point tracker
+   (visible only on the mask), lifted with the calibrated depth at
+   sub-pixel positions: an ObjectFlow. Per-frame rigid motion relative to
+   frame 0 by 3-point RANSAC (1000 iterations, 2 cm) and Kabsch with at
+   least 6 visible points (grounding/rigid.py).
+3. Re-anchoring. Chained 2D tracks drift (a few pixels over 40 frames,
+   which is degrees of rotation on a 5 cm block), so every frame is then
+   re-registered against frame 0 itself: frame 0's object pixels are
+   warped into frame t with the current motion estimate (a synthesised
+   view of the frame-0 appearance), Lucas-Kanade measures the residual
+   misalignment of the frame-0 points between that view and frame t, and
+   the motion is re-fit to the frame-0 points, a few times. The error no
+   longer accumulates: each frame's motion is measured against frame 0.
+4. Switching (grounding/switching.py): hand flow when the object flow is
+   invalid or an adjacent-frame rotation exceeds theta_max (45 degrees);
+   OBJECT_FLOW_ONLY (NovaFlow) never switches; NON_PREHENSILE always uses
+   the hand.
+5. Hand flow (grounding/hand.py): the hand estimator's keypoints, contact
+   onset from the object masks, the contact fingertip and its scale by the
+   dual-anchor calibration, translation from the fingertip, rotation from
+   the palm.
+6. Grasp selection on the REAL frame: the track object's points in the
+   observation's depth (its pixels are the video's frame-0 mask, since the
+   video starts from that frame) go to the grasp proposer with the scene
+   cloud; each candidate, best first, is checked along the whole object
+   path (see `check_grasp_along_path`): approach tilt, clearance above the
+   support, the arm's reach, inverse kinematics with the arm's model when
+   one is given, and the gripper's boxes against the scene cloud.
+7. The end-effector path: pre-grasp above the grasp (X_WE[0], where the
+   motion source's transit ends), approach, dwell while the gripper closes,
+   the carry X_WE(t) = X_WO(t) X_OE along the video's moving frames (the
+   static lead-in and tail are trimmed), release and retreat. Execution is
+   `time_scale` times slower than the video, and slower still where the
+   carry would exceed the configured Cartesian speeds.
+
+Non-prehensile pushes have no grasp: the closed gripper acts as the finger.
+Its pushing point F is on the TCP's z axis `push_point_ahead_of_tcp_m` ahead
+of the TCP (the closed fingertips; the pads meet at the TCP and the
+fingertips reach 0.0213 m beyond it), and F follows the calibrated contact
+fingertip, set back along the push by the closed fingers' half-width
+(`push_face_half_width_m`), with the gripper pointing down and its x axis
+(the fingers' broad edge) along the push.
+
+The honesty boundary (DESIGN.md section 5): only the input port is read.
+The hidden channels of an embedded video reach the grounding only through
+the embedded perception backends; GeneratedVideo.metadata is never read.
+"""
+
+import collections
+import dataclasses as dc
+import math
+import time
+
+import cv2
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import LeafSystem
+from scipy.spatial import cKDTree
+
+from novaplan_drake.backends.embedded.point_tracker import (
+    select_query_points,
+    to_grayscale,
+    visible_only_in_masks,
+)
+from novaplan_drake.backends.embedded.segmenter import erode_masks
+from novaplan_drake.backends.protocols import (
+    BackendError,
+    DepthResult,
+    PointTracker,
+    PointTracker3D,
+)
+from novaplan_drake.grounding.depth import (
+    DepthCalibration,
+    calibrate_depth_affine,
+    calibrate_depth_median_scale,
+    depth_image_to_point_cloud,
+    lift_pixels,
+    sample_depth_bilinear,
+)
+from novaplan_drake.grounding.end_effector import (
+    object_frame_from_points,
+    world_body_poses,
+)
+from novaplan_drake.grounding.errors import GroundingError
+from novaplan_drake.grounding.hand import HandFlowResult, hand_flow_poses
+from novaplan_drake.grounding.rigid import (
+    ObjectMotionEstimate,
+    fit_rigid_transform_ransac,
+    inverse_rigid,
+    object_poses_from_flow,
+    rotation_angle,
+)
+from novaplan_drake.grounding.switching import (
+    FlowSwitchDecision,
+    choose_motion_source_for_estimate,
+)
+from novaplan_drake.grounding.transforms import (
+    array_to_rigid_transforms,
+    relative_to_absolute_transforms,
+    world_poses_from_camera_deltas,
+    world_poses_to_camera_deltas,
+)
+from novaplan_drake.types import (
+    CameraIntrinsics,
+    GripperSchedule,
+    GroundedMotion,
+    GroundingMode,
+    HandTrack,
+    MotionSourceKind,
+    ObjectFlow,
+    Observation,
+    ReferenceVideo,
+)
+
+# The FR3's ready posture (scenario.FR3_Q_READY), the first guess of the
+# inverse-kinematics checks.
+_Q_NOMINAL = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0,
+                       math.pi / 2, math.pi / 4])
+
+
+# ---------------------------------------------------------------------------
+# Configuration and backends.
+
+
+@dc.dataclass
+class FlowGroundingConfig:
+    """Settings of the grounding stage; the defaults are the method's."""
+
+    # --- switching (DESIGN.md section 6, interop 7.1)
+    theta_max_deg: float = 45.0
+    # Compute the hand flow only when the rule asks for it ("when_needed")
+    # or always ("always", for diagnostics and benchmarks; the choice of
+    # flow is the same).
+    compute_hand_flow: str = "when_needed"
+    hand_flow_enabled: bool = True
+
+    # --- depth calibration (interop 3.2)
+    # "ransac_affine" (NovaPlan) or "median_scale" (NovaFlow's baseline).
+    depth_calibration: str = "ransac_affine"
+    calibration_inlier_threshold_m: float = 0.15
+    calibration_iterations: int = 1000
+    valid_depth_min_m: float = 0.6
+    valid_depth_max_m: float = 6.0
+    min_valid_depth_pixels: int = 500
+    # Frame-0 pixels whose grey level differs from the observation's by
+    # more than this are left out of the calibration (a hand or a
+    # generation artifact in frame 0), 0..255 (0 disables).
+    frame0_consistency_threshold: float = 40.0
+    seed: int = 0
+
+    # --- object flow
+    num_query_points: int = 256
+    query_min_distance_px: float = 4.0
+    query_mask_erosion_px: int = 4
+    query_quality_level: float = 0.01
+    # A tracked point counts only on the object's mask dilated by this.
+    mask_tolerance_px: int = 2
+    # The object's depth is averaged over its own valid pixels in a
+    # (2r+1)^2 window before lifting (the estimator's per-pixel noise is
+    # about 1% of the depth, 6 mm at 0.6 m); the mask is eroded by
+    # depth_mask_erosion_px first so the background stays out.
+    depth_smoothing_radius_px: int = 3
+    depth_mask_erosion_px: int = 1
+    ransac_iterations: int = 1000
+    ransac_inlier_threshold_m: float = 0.02
+    min_visible_points: int = 6
+    visibility_threshold: float = 0.5
+
+    # --- re-anchoring on frame 0 (module notes, stage 3)
+    reanchor: bool = True
+    reanchor_iterations: int = 3
+    # A frame-0 point is seen in frame t when the frame-t depth at its
+    # predicted pixel agrees with its predicted depth to this, m.
+    reanchor_depth_tolerance_m: float = 0.005
+    reanchor_inlier_threshold_m: float = 0.005
+    reanchor_ransac_iterations: int = 200
+    reanchor_window_px: int = 21
+    reanchor_pyramid_levels: int = 2
+    reanchor_forward_backward_px: float = 0.5
+    # Extra frame-0 points on a grid over the eroded mask (pixels between
+    # them; 0 uses the query points only).
+    reanchor_grid_stride_px: int = 0
+    # Stop iterating when an update moves less than this (m + rad).
+    reanchor_convergence: float = 1e-4
+
+    # --- hand flow (interop 7.2)
+    hand_epsilon: float = 0.9
+    hand_projection_radius_px: float = 15.0
+    hand_scale_min: float = 0.2
+    hand_scale_max: float = 5.0
+    hand_max_outside_fraction: float = 0.30
+
+    # --- grasp selection
+    max_grasp_candidates: int = 20
+    # The pre-grasp pose is this far back along the approach axis, m.
+    approach_distance_m: float = 0.08
+    retreat_distance_m: float = 0.08
+    # The approach axis (TCP z) may tilt this far from straight down.
+    max_approach_tilt_deg: float = 65.0
+    # The gripper's lowest point stays this far above the support, m.
+    min_support_clearance_m: float = 0.002
+    # The support height (world z, m); None estimates it from the
+    # observation's cloud around the object.
+    support_height_m: float | None = None
+    # The arm's shoulder (FR3 joint 2 axis) in the world, and its reach:
+    # the TCP within reach_max_m of it and at least reach_min_m from the
+    # base's vertical axis.
+    arm_shoulder_W: list[float] = dc.field(
+        default_factory=lambda: [0.0, 0.0, 0.333])
+    reach_max_m: float = 0.80
+    reach_min_m: float = 0.20
+    # With an arm model, full IK at every `ik_stride`-th pose of the path;
+    # consecutive solutions may differ by at most this much in any joint.
+    ik_stride: int = 3
+    max_ik_joint_step_rad: float = 1.2
+    # Scene points within this of the object's own cloud count as the
+    # object (they move with it), m.
+    object_exclusion_m: float = 0.01
+    # Colliding scene points tolerated (sensor noise).
+    max_colliding_points: int = 5
+    # Scene cloud voxel size, m.
+    scene_voxel_m: float = 0.005
+
+    # --- the gripper (Robotiq 2F-85, models/robotiq_2f85; as the grasp
+    # proposer's AntipodalGraspConfig)
+    max_opening_m: float = 0.085
+    opening_margin_m: float = 0.005
+    gripper_closed_opening_m: float = 0.0
+    pad_width_m: float = 0.022
+    finger_thickness_m: float = 0.032
+    fingertip_ahead_of_tcp_m: float = 0.0213
+    palm_behind_tcp_m: float = 0.0565
+    palm_half_width_x_m: float = 0.035
+    palm_half_width_y_m: float = 0.045
+    wrist_clearance_m: float = 0.10
+
+    # --- timing of the executed motion
+    # Execution is this many times slower than the video.
+    time_scale: float = 2.5
+    approach_duration_s: float = 1.5
+    close_duration_s: float = 0.8
+    open_duration_s: float = 0.6
+    retreat_duration_s: float = 1.0
+    approach_samples: int = 8
+    # The carry is slowed further if it would exceed these.
+    max_translational_speed: float = 0.5
+    max_rotational_speed: float = 1.5
+    # Frames before the object first moves this much (m, deg) are the
+    # static lead-in, trimmed (likewise the static tail).
+    static_translation_m: float = 0.003
+    static_rotation_deg: float = 1.5
+
+    # --- non-prehensile pushes (module notes)
+    push_point_ahead_of_tcp_m: float = 0.012
+    push_face_half_width_m: float = 0.011
+    push_pre_contact_back_m: float = 0.05
+    push_pre_contact_up_m: float = 0.06
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field."""
+        if self.compute_hand_flow not in ("when_needed", "always"):
+            raise ValueError(
+                f"FlowGroundingConfig.compute_hand_flow must be "
+                f"'when_needed' or 'always', got {self.compute_hand_flow!r}")
+        if self.depth_calibration not in ("ransac_affine", "median_scale"):
+            raise ValueError(
+                f"FlowGroundingConfig.depth_calibration must be "
+                f"'ransac_affine' or 'median_scale', got "
+                f"{self.depth_calibration!r}")
+        for name in ("theta_max_deg", "time_scale", "approach_distance_m",
+                     "max_translational_speed", "max_rotational_speed"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FlowGroundingConfig.{name} must be "
+                                 f"positive, got {getattr(self, name)}")
+        if self.num_query_points < 1 or self.min_visible_points < 3:
+            raise ValueError(
+                f"FlowGroundingConfig: num_query_points must be >= 1 and "
+                f"min_visible_points >= 3, got {self.num_query_points} and "
+                f"{self.min_visible_points}")
+        if self.reanchor_window_px < 3 or self.reanchor_window_px % 2 == 0:
+            raise ValueError(
+                f"FlowGroundingConfig.reanchor_window_px must be odd and "
+                f">= 3, got {self.reanchor_window_px}")
+
+
+@dc.dataclass
+class GroundingBackends:
+    """The model roles the grounding uses (backends/protocols.py).
+
+    `tracker` is a PointTracker (2D tracks, lifted here) or a
+    PointTracker3D (e.g. NovaPlan's object-flow service, given the
+    calibrated depth). `hand` may be None (no hand flow).
+    """
+
+    depth: object  # DepthEstimator
+    segmenter: object  # Segmenter
+    tracker: object  # PointTracker or PointTracker3D
+    grasp: object  # GraspProposer
+    hand: object | None = None  # HandPoseEstimator
+
+    @staticmethod
+    def embedded(seed: int = 0) -> "GroundingBackends":
+        """The embedded (CPU, no weights) perception, seeded."""
+        from novaplan_drake.backends.embedded.depth_estimator import (
+            EmbeddedDepthConfig, EmbeddedDepthEstimator)
+        from novaplan_drake.backends.embedded.grasp_proposer import (
+            AntipodalGraspConfig, AntipodalGraspProposer)
+        from novaplan_drake.backends.embedded.hand_pose import (
+            EmbeddedHandPoseConfig, EmbeddedHandPoseEstimator)
+        from novaplan_drake.backends.embedded.point_tracker import (
+            EmbeddedPointTracker)
+        from novaplan_drake.backends.embedded.segmenter import (
+            EmbeddedSegmenter)
+        return GroundingBackends(
+            depth=EmbeddedDepthEstimator(EmbeddedDepthConfig(seed=seed)),
+            segmenter=EmbeddedSegmenter(),
+            tracker=EmbeddedPointTracker(),
+            grasp=AntipodalGraspProposer(AntipodalGraspConfig(seed=seed)),
+            hand=EmbeddedHandPoseEstimator(EmbeddedHandPoseConfig(
+                seed=seed)))
+
+    @staticmethod
+    def from_config(config) -> "GroundingBackends":
+        """The roles a scenario's BackendsConfig selects."""
+        from novaplan_drake.backends import config as backends_config
+        return GroundingBackends(
+            depth=backends_config.make_depth_estimator(config),
+            segmenter=backends_config.make_segmenter(config),
+            tracker=backends_config.make_point_tracker(config),
+            grasp=backends_config.make_grasp_proposer(config),
+            hand=backends_config.make_hand_estimator(config))
+
+
+class GroundingRejection(Exception):
+    """A video that cannot be grounded (internal: becomes a rejection)."""
+
+    def __init__(self, reason: str, source=MotionSourceKind.NONE):
+        super().__init__(reason)
+        self.reason = reason
+        self.source = MotionSourceKind(source)
+
+
+# ---------------------------------------------------------------------------
+# Results.
+
+
+@dc.dataclass
+class GroundingResult:
+    """The grounded motion with the intermediate results behind it.
+
+    Everything but `motion` is for tests, diagnostics and benchmarks:
+    `object_motions_C` (T x 4 x 4, the track object's motion from frame 0
+    in the camera frame, after re-anchoring) and `object_estimate` (the
+    per-frame fit), `hand_flow`, `decision`, the calibration, the grasp
+    and `X_WO_initial` (the object frame O at frame 0 in the world).
+    """
+
+    motion: GroundedMotion
+    intrinsics: CameraIntrinsics | None = None
+    depth_calibration: DepthCalibration | None = None
+    object_estimate: ObjectMotionEstimate | None = None
+    object_motions_C: np.ndarray | None = None
+    decision: FlowSwitchDecision | None = None
+    hand_flow: HandFlowResult | None = None
+    hand_track: HandTrack | None = None
+    X_WO_initial: RigidTransform | None = None
+    X_OE: RigidTransform | None = None
+    seconds: dict = dc.field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------
+# Small helpers.
+
+
+def _resize_nearest(image: np.ndarray, width: int, height: int):
+    if image.shape[:2] == (height, width):
+        return image
+    return cv2.resize(image, (width, height),
+                      interpolation=cv2.INTER_NEAREST)
+
+
+def _mask_box(mask: np.ndarray, margin: int):
+    """(r0, r1, c0, c1) of the mask's bounding box grown by margin, or None.
+    """
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    columns = np.flatnonzero(mask.any(axis=0))
+    height, width = mask.shape
+    return (max(int(rows[0]) - margin, 0),
+            min(int(rows[-1]) + margin + 1, height),
+            max(int(columns[0]) - margin, 0),
+            min(int(columns[-1]) + margin + 1, width))
+
+
+def _project(points_C: np.ndarray, intrinsics: CameraIntrinsics):
+    """Pixels of points (N x 3) with z > 0 (others NaN)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(points_C[:, 2] > 1e-9, points_C[:, 2], np.nan)
+        return np.stack([intrinsics.fx * points_C[:, 0] / z + intrinsics.cx,
+                         intrinsics.fy * points_C[:, 1] / z + intrinsics.cy],
+                        axis=1)
+
+
+def _transform_points(X: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ X[:3, :3].T + X[:3, 3]
+
+
+def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel (the first), keeping input order."""
+    if points.shape[0] == 0 or voxel <= 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def _json_float(value) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _pose_summary(X: RigidTransform) -> dict:
+    return {"translation": [float(x) for x in X.translation()],
+            "rotation": [[float(x) for x in row]
+                         for row in X.rotation().matrix()]}
+
+
+# ---------------------------------------------------------------------------
+# Stage 1: depth.
+
+
+def video_intrinsics(video, observation: Observation) -> CameraIntrinsics:
+    """The video's camera: the observation's, scaled to the video's grid.
+
+    A video is conditioned on the observation's frame, so it shows the
+    same camera; a different aspect ratio would need a crop the grounding
+    cannot know, and is refused (GroundingError).
+    """
+    height, width = video.frames.shape[1:3]
+    source = observation.intrinsics
+    ratio_video = width / float(height)
+    ratio_observation = source.width / float(source.height)
+    if abs(ratio_video / ratio_observation - 1.0) > 0.01:
+        raise GroundingError(
+            f"the video is {width}x{height} but the observation's "
+            f"intrinsics are for {source.width}x{source.height}: a "
+            f"different aspect ratio, so the intrinsics do not describe "
+            f"the video")
+    return source.scaled_to(width, height)
+
+
+def calibration_mask(video, observation: Observation,
+                     hand_mask_frame0: np.ndarray | None,
+                     threshold: float) -> np.ndarray:
+    """Frame-0 pixels fit for depth calibration (H x W bool, video grid).
+
+    The moving hand is left out (its depth is not the scene's), and so is
+    any pixel whose grey level differs from the observation's by more than
+    `threshold`: frame 0 should reproduce the observation, and where it
+    does not, the sensor depth says nothing about the generated one.
+    """
+    height, width = video.frames.shape[1:3]
+    keep = np.ones((height, width), dtype=bool)
+    if hand_mask_frame0 is not None:
+        keep &= ~np.asarray(hand_mask_frame0, dtype=bool)
+    if threshold > 0:
+        frame0 = to_grayscale(video.frames[0]).astype(np.int16)
+        real = to_grayscale(_resize_nearest(observation.rgb, width,
+                                            height)).astype(np.int16)
+        keep &= np.abs(frame0 - real) <= threshold
+    return keep
+
+
+def metric_depth_of_video(video, observation: Observation, depth_backend,
+                          intrinsics: CameraIntrinsics, mask: np.ndarray,
+                          config: FlowGroundingConfig):
+    """(metric depth T x H x W float32 on the video grid, calibration).
+
+    Relative depth is calibrated on frame 0 against the observation's
+    sensor depth (resized by nearest neighbour to the video grid) over
+    `mask`; metric depth is used as given (calibration None). Raises
+    GroundingError when the depth is unusable (too few valid pixels,
+    all-NaN, the wrong number of frames).
+    """
+    num_frames, height, width = video.frames.shape[:3]
+    result = depth_backend.estimate_depth(
+        video, conditioning_observation=observation)
+    if not isinstance(result, DepthResult):
+        raise GroundingError(f"the depth backend returned "
+                             f"{type(result).__name__}, not a DepthResult")
+    if result.depth.shape[0] != num_frames:
+        raise GroundingError(
+            f"the depth backend returned {result.depth.shape[0]} frames for "
+            f"a {num_frames}-frame video")
+    depth = result.depth
+    if depth.shape[1:] != (height, width):
+        # Another grid (e.g. a service's inference resolution) with the
+        # same field of view: back onto the video's pixels.
+        depth = np.stack([_resize_nearest(frame, width, height)
+                          for frame in depth])
+    if result.is_metric:
+        return depth.astype(np.float32), None
+    sensor = _resize_nearest(observation.depth, width, height)
+    arguments = dict(
+        mask=mask, min_valid_pixels=config.min_valid_depth_pixels,
+        valid_depth_min=config.valid_depth_min_m,
+        valid_depth_max=config.valid_depth_max_m,
+        inlier_threshold=config.calibration_inlier_threshold_m)
+    if config.depth_calibration == "median_scale":
+        calibration = calibrate_depth_median_scale(depth[0], sensor,
+                                                   **arguments)
+    else:
+        calibration = calibrate_depth_affine(
+            depth[0], sensor, num_iterations=config.calibration_iterations,
+            rng=config.seed, **arguments)
+    return calibration.apply(depth).astype(np.float32), calibration
+
+
+def smooth_depth_in_masks(depth: np.ndarray, masks: np.ndarray,
+                          radius_px: int, erosion_px: int = 1,
+                          min_support: float = 0.3) -> np.ndarray:
+    """The object's own depth, denoised: T x H x W float32, NaN elsewhere.
+
+    Each pixel of the (eroded) mask gets the mean of the valid depth of
+    the mask's pixels in its (2r+1)^2 window (holes are filled where at
+    least `min_support` of the window is valid). Only the object's pixels
+    are averaged, so its silhouette does not pick up the background's
+    depth; the mean of a plane over a centred window is the plane at the
+    centre, so flat faces are not biased.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    masks = np.asarray(masks, dtype=bool)
+    eroded = erode_masks(masks, erosion_px) if erosion_px > 0 else masks
+    result = np.full(depth.shape, np.nan, dtype=np.float32)
+    size = 2 * int(radius_px) + 1
+    for frame in range(depth.shape[0]):
+        box = _mask_box(eroded[frame], size)
+        if box is None:
+            continue
+        r0, r1, c0, c1 = box
+        values = depth[frame, r0:r1, c0:c1]
+        mask = eroded[frame, r0:r1, c0:c1]
+        with np.errstate(invalid="ignore"):
+            usable = mask & np.isfinite(values) & (values > 0)
+        if radius_px <= 0:
+            result[frame, r0:r1, c0:c1] = np.where(usable, values, np.nan)
+            continue
+        sums = cv2.boxFilter(np.where(usable, values, 0.0).astype(
+            np.float32), -1, (size, size), normalize=False,
+            borderType=cv2.BORDER_CONSTANT)
+        counts = cv2.boxFilter(usable.astype(np.float32), -1, (size, size),
+                               normalize=False,
+                               borderType=cv2.BORDER_CONSTANT)
+        enough = mask & (counts >= min_support * size * size)
+        result[frame, r0:r1, c0:c1] = np.where(
+            enough, sums / np.maximum(counts, 1.0), np.nan)
+    return result
+
+
+# ---------------------------------------------------------------------------
+# Stage 2: object flow.
+
+
+def object_flow_from_tracks(tracks_px: np.ndarray, visibility: np.ndarray,
+                            object_depth: np.ndarray,
+                            intrinsics: CameraIntrinsics) -> ObjectFlow:
+    """2D tracks lifted with per-frame metric depth (bilinear, sub-pixel).
+
+    A point is visible where it was tracked visibly and has depth there.
+    """
+    num_frames, num_points = tracks_px.shape[:2]
+    points = np.full((num_frames, num_points, 3), np.nan)
+    for frame in range(num_frames):
+        pixels = tracks_px[frame].astype(np.float64)
+        points[frame] = lift_pixels(
+            pixels, sample_depth_bilinear(object_depth[frame], pixels),
+            intrinsics)
+    visible = np.asarray(visibility, dtype=bool) & np.all(
+        np.isfinite(points), axis=2)
+    return ObjectFlow(points_C=points, visibility=visible.astype(np.float32))
+
+
+def _local_normalise(gray: np.ndarray, valid: np.ndarray,
+                     radius: int = 7) -> np.ndarray:
+    """Zero-mean, unit-contrast local grey levels as uint8 (128 = mean).
+
+    Lucas-Kanade assumes constant brightness; a face that turns changes
+    its shading, so both images are normalised over a window first. Pixels
+    outside `valid` become 128 (no gradient, no pull).
+    """
+    size = (2 * radius + 1, 2 * radius + 1)
+    values = gray.astype(np.float32)
+    weights = valid.astype(np.float32)
+    counts = cv2.boxFilter(weights, -1, size, normalize=False)
+    safe = np.maximum(counts, 1e-6)
+    mean = cv2.boxFilter(values * weights, -1, size, normalize=False) / safe
+    mean_square = cv2.boxFilter(values * values * weights, -1, size,
+                                normalize=False) / safe
+    deviation = np.sqrt(np.maximum(mean_square - mean * mean, 4.0))
+    normalised = 128.0 + 40.0 * (values - mean) / deviation
+    normalised = np.where(valid, normalised, 128.0)
+    return np.clip(normalised, 0.0, 255.0).astype(np.uint8)
+
+
+@dc.dataclass(frozen=True)
+class ReanchoredMotions:
+    """The object's motion re-registered against frame 0, per frame.
+
+    `methods[t]` is "identity" (frame 0), "reanchored", "flow" (the
+    re-anchoring failed; the object-flow fit is kept) or "failed".
+    """
+
+    motions: np.ndarray  # T x 4 x 4
+    valid: np.ndarray  # T bool
+    num_points: np.ndarray  # T int
+    residuals_rms: np.ndarray  # T metres
+    methods: tuple
+
+    def quality(self) -> dict:
+        return {"methods": list(self.methods),
+                "num_points": [int(x) for x in self.num_points],
+                "residuals_rms_m": [_json_float(x)
+                                    for x in self.residuals_rms]}
+
+
+def reanchor_object_motions(
+        gray_frames, object_depth: np.ndarray, masks: np.ndarray,
+        intrinsics: CameraIntrinsics, p_C0_points: np.ndarray,
+        motions: np.ndarray, valid: np.ndarray,
+        config: FlowGroundingConfig) -> ReanchoredMotions:
+    """Re-registers each frame's motion against frame 0 (module stage 3).
+
+    gray_frames: T grayscale images; object_depth: the object's smoothed
+    metric depth (T x H x W, NaN off the object); p_C0_points: frame-0
+    points on the object (M x 3, camera frame); motions/valid: the object
+    flow's fit. Frame t starts from frame t-1's re-anchored motion times
+    the flow's own step t-1 -> t, so the start is close (the step is
+    short), and then, `reanchor_iterations` times: frame 0's object pixels
+    are warped into frame t by the estimate (each frame-t object pixel is
+    lifted with its depth, moved back to frame 0 and looked up there, if
+    frame 0 saw that surface point), Lucas-Kanade finds each frame-0
+    point's residual offset between the warped view and frame t (both
+    locally normalised), the offsets are lifted with frame t's depth, and
+    the motion is re-fit to the frame-0 points (RANSAC + Kabsch). Frames
+    the flow could not fit are left as they are.
+    """
+    num_frames = motions.shape[0]
+    height, width = object_depth.shape[1:]
+    refined = motions.copy()
+    refined_valid = np.asarray(valid, dtype=bool).copy()
+    num_points = np.zeros(num_frames, dtype=np.int64)
+    residuals = np.full(num_frames, np.nan)
+    residuals[0] = 0.0
+    methods = ["identity"]
+    window = config.reanchor_window_px
+    lk = dict(winSize=(window, window),
+              maxLevel=config.reanchor_pyramid_levels,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30,
+                        0.01),
+              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    tolerance = config.reanchor_depth_tolerance_m
+    gray0 = gray_frames[0].astype(np.float32)
+    depth0 = object_depth[0]
+    margin = window + 8
+    for frame in range(1, num_frames):
+        if not valid[frame]:
+            methods.append("failed")
+            continue
+        if refined_valid[frame - 1] and valid[frame - 1]:
+            X_estimate = (refined[frame - 1] @ inverse_rigid(
+                motions[frame - 1]) @ motions[frame])
+        else:
+            X_estimate = motions[frame].copy()
+        box = _mask_box(masks[frame], margin)
+        method = "flow"
+        if box is not None:
+            r0, r1, c0, c1 = box
+            depth_t = object_depth[frame, r0:r1, c0:c1]
+            rows, columns = np.nonzero(np.isfinite(depth_t))
+            pixels_t = np.stack([columns + c0, rows + r0], axis=1).astype(
+                np.float64)
+            p_Ct = lift_pixels(pixels_t, depth_t[rows, columns], intrinsics)
+            image_t = _local_normalise(gray_frames[frame][r0:r1, c0:c1],
+                                       np.ones(depth_t.shape, bool))
+            for _ in range(config.reanchor_iterations):
+                # The warped view: frame 0's grey level at each frame-t
+                # object pixel, where frame 0 saw the same surface point.
+                p_C0 = _transform_points(inverse_rigid(X_estimate), p_Ct)
+                pixels_0 = _project(p_C0, intrinsics)
+                z0 = sample_depth_bilinear(depth0, pixels_0)
+                with np.errstate(invalid="ignore"):
+                    seen = np.abs(z0 - p_C0[:, 2]) < tolerance
+                map_u = np.full(depth_t.shape, -1.0, np.float32)
+                map_v = np.full(depth_t.shape, -1.0, np.float32)
+                map_u[rows[seen], columns[seen]] = pixels_0[seen, 0]
+                map_v[rows[seen], columns[seen]] = pixels_0[seen, 1]
+                warped = cv2.remap(gray0, map_u, map_v, cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT,
+                                   borderValue=0)
+                warped_valid = np.zeros(depth_t.shape, bool)
+                warped_valid[rows[seen], columns[seen]] = True
+                if np.count_nonzero(warped_valid) < config.min_visible_points:
+                    break
+                image_warped = _local_normalise(warped, warped_valid)
+                # Where the frame-0 points should be in frame t.
+                p_Ct_predicted = _transform_points(X_estimate, p_C0_points)
+                predicted = _project(p_Ct_predicted, intrinsics)
+                z_t = sample_depth_bilinear(object_depth[frame], predicted)
+                local = predicted - [c0, r0]
+                with np.errstate(invalid="ignore"):
+                    usable = ((np.abs(z_t - p_Ct_predicted[:, 2]) < tolerance)
+                              & (local[:, 0] >= 0) & (local[:, 1] >= 0)
+                              & (local[:, 0] <= c1 - c0 - 1)
+                              & (local[:, 1] <= r1 - r0 - 1))
+                chosen = np.flatnonzero(usable)
+                if chosen.size:
+                    rounded = np.round(local[chosen]).astype(np.int64)
+                    chosen = chosen[warped_valid[rounded[:, 1],
+                                                 rounded[:, 0]]]
+                if chosen.size < config.min_visible_points:
+                    break
+                start = local[chosen].astype(np.float32).reshape(-1, 1, 2)
+                found, ok, _ = cv2.calcOpticalFlowPyrLK(
+                    image_warped, image_t, start, start.copy(), **lk)
+                back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+                    image_t, image_warped, found, start.copy(), **lk)
+                found = found.reshape(-1, 2).astype(np.float64)
+                good = (ok.reshape(-1).astype(bool)
+                        & ok_back.reshape(-1).astype(bool)
+                        & (np.linalg.norm(back.reshape(-1, 2) - start.reshape(
+                            -1, 2), axis=1)
+                           <= config.reanchor_forward_backward_px))
+                pixels_found = found[good] + [c0, r0]
+                p_Ct_found = lift_pixels(
+                    pixels_found,
+                    sample_depth_bilinear(object_depth[frame], pixels_found),
+                    intrinsics)
+                fit = fit_rigid_transform_ransac(
+                    p_C0_points[chosen[good]], p_Ct_found,
+                    min_visible_points=config.min_visible_points,
+                    num_iterations=config.reanchor_ransac_iterations,
+                    inlier_threshold=config.reanchor_inlier_threshold_m,
+                    rng=config.seed + frame)
+                if not fit.success:
+                    break
+                step = inverse_rigid(X_estimate) @ fit.X
+                X_estimate = fit.X
+                method = "reanchored"
+                num_points[frame] = fit.num_inliers
+                residuals[frame] = fit.residual_rms
+                if (float(rotation_angle(step[:3, :3]))
+                        + float(np.linalg.norm(step[:3, 3]))
+                        < config.reanchor_convergence):
+                    break
+        if method == "reanchored":
+            refined[frame] = X_estimate
+        else:
+            refined[frame] = motions[frame]
+        methods.append(method)
+    return ReanchoredMotions(refined, refined_valid, num_points, residuals,
+                             tuple(methods))
+
+
+def _trim_static(motions: np.ndarray, valid_frames: np.ndarray,
+                 config: FlowGroundingConfig):
+    """(first, last) video frames of the carry: the static lead-in and tail
+    (within static_translation_m and static_rotation_deg of the first and
+    last pose) are cut, keeping one static frame at each end."""
+    frames = np.asarray(valid_frames, dtype=np.int64)
+    translation_limit = config.static_translation_m
+    rotation_limit = math.radians(config.static_rotation_deg)
+
+    def moved(X_a, X_b):
+        step = X_a @ inverse_rigid(X_b)
+        return (np.linalg.norm(step[:3, 3]) > translation_limit
+                or float(rotation_angle(step[:3, :3])) > rotation_limit)
+
+    first_index = 0
+    for index in range(1, frames.size):
+        if moved(motions[index], motions[0]):
+            first_index = max(index - 1, 0)
+            break
+    else:
+        return int(frames[0]), int(frames[-1])
+    last_index = frames.size - 1
+    for index in range(frames.size - 2, -1, -1):
+        if moved(motions[index], motions[-1]):
+            last_index = min(index + 1, frames.size - 1)
+            break
+    return int(frames[first_index]), int(frames[last_index])
+
+
+# ---------------------------------------------------------------------------
+# Stage 6: grasp selection.
+
+
+@dc.dataclass(frozen=True)
+class GraspChoice:
+    """The selected grasp, or why none works."""
+
+    success: bool
+    reason: str
+    X_OE: RigidTransform | None = None
+    width: float = 0.0
+    pregrasp_opening: float = 0.0
+    score: float = 0.0
+    candidates_checked: int = 0
+    rejections: tuple = ()
+
+
+def _gripper_corners_E(opening: float, config: FlowGroundingConfig):
+    """The fingers' outer corners in E (8 x 3), for the support check."""
+    outer = opening / 2.0 + config.finger_thickness_m
+    half_x = config.pad_width_m / 2.0
+    return np.array([[x, y, z] for x in (-half_x, half_x)
+                     for y in (-outer, outer)
+                     for z in (config.fingertip_ahead_of_tcp_m,
+                               -config.palm_behind_tcp_m)])
+
+
+def count_points_in_gripper(points_E: np.ndarray, opening: float,
+                            config: FlowGroundingConfig) -> int:
+    """Points (N x 3, in the TCP frame E) inside the gripper's boxes.
+
+    The boxes: two fingers beside the pads (from the fingertips to the
+    housing, `opening` apart), the housing, and the wrist behind it out to
+    `wrist_clearance_m`. The space between the pads is free (the object).
+    """
+    if points_E.shape[0] == 0:
+        return 0
+    x = np.abs(points_E[:, 0])
+    y = np.abs(points_E[:, 1])
+    z = points_E[:, 2]
+    inner = opening / 2.0
+    outer = inner + config.finger_thickness_m
+    in_fingers = ((x <= config.pad_width_m / 2.0) & (y >= inner)
+                  & (y <= outer) & (z >= -config.palm_behind_tcp_m)
+                  & (z <= config.fingertip_ahead_of_tcp_m))
+    palm_y = max(config.palm_half_width_y_m, outer)
+    in_palm = ((x <= config.palm_half_width_x_m) & (y <= palm_y)
+               & (z < -config.palm_behind_tcp_m)
+               & (z >= -config.palm_behind_tcp_m - config.wrist_clearance_m))
+    return int(np.count_nonzero(in_fingers | in_palm))
+
+
+def estimate_support_height(object_points_W: np.ndarray,
+                            scene_points_W: np.ndarray) -> float:
+    """The height of the surface the object stands on (world z, m).
+
+    The median height of the scene in a ring around the object's footprint
+    (2 to 12 cm beyond its extent), where the support shows; the object's
+    lowest point when the ring is empty.
+    """
+    centre = np.median(object_points_W[:, :2], axis=0)
+    extent = float(np.max(np.linalg.norm(object_points_W[:, :2] - centre,
+                                         axis=1)))
+    if scene_points_W.shape[0]:
+        distance = np.linalg.norm(scene_points_W[:, :2] - centre, axis=1)
+        ring = ((distance > extent + 0.02) & (distance < extent + 0.12)
+                & (scene_points_W[:, 2] < np.min(object_points_W[:, 2])
+                   + 0.02))
+        if np.count_nonzero(ring) >= 20:
+            return float(np.median(scene_points_W[ring, 2]))
+    return float(np.percentile(object_points_W[:, 2], 1))
+
+
+def _approach_tilt(X_WE: RigidTransform) -> float:
+    """Angle (rad) between the TCP's approach axis and straight down."""
+    z_E = X_WE.rotation().matrix()[:, 2]
+    return float(math.acos(np.clip(-z_E[2], -1.0, 1.0)))
+
+
+def check_pose_sequence(poses, openings, scene_tree, scene_points_W,
+                        support_height: float, config: FlowGroundingConfig,
+                        arm_model=None, check_collisions=None) -> str:
+    """'' when the arm can follow the TCP poses, else the reason.
+
+    `openings[k]` is the gripper opening at pose k (for the boxes);
+    `check_collisions[k]` whether pose k is checked against the scene
+    (default all). See `check_grasp_along_path` for the checks.
+    """
+    shoulder = np.asarray(config.arm_shoulder_W, dtype=np.float64)
+    max_tilt = math.radians(config.max_approach_tilt_deg)
+    radius = float(np.linalg.norm([
+        config.palm_behind_tcp_m + config.wrist_clearance_m,
+        config.max_opening_m / 2 + config.finger_thickness_m,
+        config.palm_half_width_x_m]))
+    for k, (X_WE, opening) in enumerate(zip(poses, openings)):
+        tilt = _approach_tilt(X_WE)
+        if tilt > max_tilt + 1e-9:
+            return (f"pose {k}: approach axis {math.degrees(tilt):.0f} deg "
+                    f"from straight down (limit "
+                    f"{config.max_approach_tilt_deg:.0f} deg)")
+        corners_W = X_WE.multiply(_gripper_corners_E(opening, config).T).T
+        lowest = float(np.min(corners_W[:, 2]))
+        if lowest < support_height + config.min_support_clearance_m:
+            return (f"pose {k}: the gripper reaches "
+                    f"{1000 * (support_height - lowest):.0f} mm below the "
+                    f"support (clearance "
+                    f"{1000 * config.min_support_clearance_m:.0f} mm)")
+        p = X_WE.translation()
+        reach = float(np.linalg.norm(p - shoulder))
+        if reach > config.reach_max_m:
+            return (f"pose {k}: the TCP is {reach:.2f} m from the shoulder "
+                    f"(reach {config.reach_max_m:.2f} m)")
+        if float(np.linalg.norm(p[:2] - shoulder[:2])) < config.reach_min_m:
+            return (f"pose {k}: the TCP is within {config.reach_min_m:.2f} "
+                    f"m of the arm's base axis")
+        if scene_tree is not None and (check_collisions is None
+                                       or check_collisions[k]):
+            nearby = scene_tree.query_ball_point(p, radius)
+            if nearby:
+                points_E = X_WE.inverse().multiply(
+                    scene_points_W[nearby].T).T
+                count = count_points_in_gripper(points_E, opening, config)
+                if count > config.max_colliding_points:
+                    return (f"pose {k}: the gripper collides with {count} "
+                            f"scene points")
+    if arm_model is not None:
+        from novaplan_drake.diff_ik_source import solve_pose_ik
+        stride = max(int(config.ik_stride), 1)
+        indices = sorted(set(range(0, len(poses), stride))
+                         | {len(poses) - 1})
+        q_previous = _Q_NOMINAL.copy()
+        if q_previous.size != arm_model.num_joints:
+            q_previous = np.zeros(arm_model.num_joints)
+        for count, k in enumerate(indices):
+            q = solve_pose_ik(arm_model, poses[k], q_previous)
+            if q is None:
+                return f"pose {k}: no inverse-kinematics solution"
+            step = float(np.max(np.abs(q - q_previous)))
+            if count > 0 and step > config.max_ik_joint_step_rad:
+                return (f"pose {k}: the arm would swing a joint by "
+                        f"{step:.2f} rad between path samples")
+            q_previous = q
+    return ""
+
+
+def _approach_pose(X_WE: RigidTransform, distance: float) -> RigidTransform:
+    """X_WE moved `distance` back along its approach axis (TCP -z)."""
+    return X_WE.multiply(RigidTransform([0.0, 0.0, -distance]))
+
+
+def check_grasp_along_path(X_OE: RigidTransform, X_WO_path, width: float,
+                           pregrasp_opening: float, scene_tree,
+                           scene_points_W, support_height: float,
+                           config: FlowGroundingConfig,
+                           arm_model=None) -> str:
+    """'' when the grasp works along the whole object path, else why.
+
+    The poses: the pre-grasp (approach_distance_m back along the approach
+    axis), the grasp, every carried pose X_WO(t) X_OE, and the retreat
+    from the last. Each must have its approach axis within
+    max_approach_tilt_deg of straight down (the FR3's comfortable wrist),
+    keep the gripper's fingers above the support, keep the TCP within the
+    arm's reach (and, with an arm model, have an inverse-kinematics
+    solution without a joint swinging between samples), and keep the
+    gripper's boxes clear of the scene cloud. The scene check covers the
+    approach and the first carried poses, where the scene is as observed;
+    later in the carry the object may be set down onto another one (the
+    video's own business), so only the support and reach are checked there.
+    """
+    X_WE_grasp = X_WO_path[0].multiply(X_OE)
+    poses = [_approach_pose(X_WE_grasp, config.approach_distance_m),
+             _approach_pose(X_WE_grasp, 0.5 * config.approach_distance_m),
+             X_WE_grasp]
+    openings = [pregrasp_opening] * 3
+    collide = [True] * 3
+    for index, X_WO in enumerate(X_WO_path[1:]):
+        poses.append(X_WO.multiply(X_OE))
+        openings.append(width)
+        # While the object is near where it was seen, the scene around it
+        # is the observed one.
+        near_start = np.linalg.norm(
+            X_WO.translation() - X_WO_path[0].translation()) < 0.03
+        collide.append(bool(near_start))
+    poses.append(_approach_pose(poses[-1], config.retreat_distance_m))
+    openings.append(pregrasp_opening)
+    collide.append(False)
+    return check_pose_sequence(poses, openings, scene_tree, scene_points_W,
+                               support_height, config, arm_model, collide)
+
+
+def observation_object_cloud(observation: Observation,
+                             object_mask_video: np.ndarray) -> np.ndarray:
+    """The track object's points in the world, from the REAL depth.
+
+    Frame 0 of the video reproduces the observation, so its object mask
+    (resized to the observation's grid) marks the object's pixels there.
+    """
+    intrinsics = observation.intrinsics
+    mask = _resize_nearest(object_mask_video.astype(np.uint8),
+                           intrinsics.width, intrinsics.height).astype(bool)
+    mask = erode_masks(mask[np.newaxis], 1)[0]
+    p_C = depth_image_to_point_cloud(observation.depth, intrinsics,
+                                     mask=mask)
+    if p_C.shape[0] == 0:
+        return p_C
+    return observation.X_WC.multiply(p_C.T).T
+
+
+def observation_scene_cloud(observation: Observation, centre_W: np.ndarray,
+                            radius: float, voxel: float,
+                            stride: int = 2) -> np.ndarray:
+    """The observation's depth as world points within `radius` of centre."""
+    p_C = depth_image_to_point_cloud(observation.depth,
+                                     observation.intrinsics, stride=stride)
+    if p_C.shape[0] == 0:
+        return p_C
+    p_W = observation.X_WC.multiply(p_C.T).T
+    p_W = p_W[np.linalg.norm(p_W - centre_W, axis=1) < radius]
+    return _voxel_downsample(p_W, voxel)
+
+
+def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
+                 X_WO_path, proposer, config: FlowGroundingConfig,
+                 arm_model=None) -> GraspChoice:
+    """The best grasp that works along the whole object path.
+
+    The proposer's candidates (best first), each also tried turned half a
+    turn about its approach axis (the gripper is symmetric, and the turn
+    may suit the wrist better), are checked with check_grasp_along_path;
+    the first that passes is taken.
+    """
+    X_WO0 = X_WO_path[0]
+    candidates = proposer.propose_grasps(
+        object_points_W, scene_points_W, X_FO=X_WO0,
+        max_grasps=config.max_grasp_candidates)
+    if not candidates:
+        return GraspChoice(False, "the grasp proposer found no grasp on the "
+                                  "object's points")
+    support = (config.support_height_m if config.support_height_m
+               is not None else estimate_support_height(object_points_W,
+                                                        scene_points_W))
+    # Scene points on the object move with it: not obstacles.
+    object_tree = cKDTree(object_points_W)
+    if scene_points_W.shape[0]:
+        distance, _ = object_tree.query(scene_points_W, k=1)
+        obstacles = scene_points_W[distance > config.object_exclusion_m]
+    else:
+        obstacles = scene_points_W
+    obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
+    rejections = []
+    half_turn = RigidTransform(RotationMatrix.MakeZRotation(math.pi))
+    checked = 0
+    for index, candidate in enumerate(candidates):
+        width = float(candidate.opening if candidate.opening is not None
+                      else candidate.metadata.get("width", 0.05))
+        pregrasp = float(candidate.metadata.get(
+            "pregrasp_opening", width + 2 * config.opening_margin_m))
+        pregrasp = min(max(pregrasp, width), config.max_opening_m)
+        for X_OE in (candidate.X_OG, candidate.X_OG.multiply(half_turn)):
+            checked += 1
+            why = check_grasp_along_path(
+                X_OE, X_WO_path, width, pregrasp, obstacle_tree, obstacles,
+                support, config, arm_model)
+            if not why:
+                return GraspChoice(
+                    True, "", X_OE=X_OE, width=width,
+                    pregrasp_opening=pregrasp, score=float(candidate.score),
+                    candidates_checked=checked,
+                    rejections=tuple(rejections))
+            rejections.append(f"grasp {index}: {why}")
+    return GraspChoice(
+        False, f"no reachable, collision-free grasp along the object path "
+               f"({len(candidates)} candidates; first: {rejections[0]})",
+        candidates_checked=checked, rejections=tuple(rejections))
+
+
+# ---------------------------------------------------------------------------
+# Stage 7: the end-effector path.
+
+
+@dc.dataclass
+class _PathBuilder:
+    """Accumulates poses, their times and their video frames (-1: none)."""
+
+    times: list = dc.field(default_factory=list)
+    poses: list = dc.field(default_factory=list)
+    frames: list = dc.field(default_factory=list)
+
+    def add(self, time_s: float, X_WE: RigidTransform, frame: int = -1):
+        if self.times and time_s <= self.times[-1] + 1e-9:
+            time_s = self.times[-1] + 1e-3
+        self.times.append(float(time_s))
+        self.poses.append(X_WE)
+        self.frames.append(int(frame))
+
+    def add_segment(self, X_from: RigidTransform, X_to: RigidTransform,
+                    duration: float, samples: int):
+        """Minimum-jerk samples from X_from (excluded) to X_to."""
+        start = self.times[-1]
+        quaternion_from = X_from.rotation().ToQuaternion()
+        quaternion_to = X_to.rotation().ToQuaternion()
+        for k in range(1, samples + 1):
+            s = k / samples
+            s = s ** 3 * (10 - 15 * s + 6 * s * s)
+            p = (1 - s) * X_from.translation() + s * X_to.translation()
+            R = RotationMatrix(quaternion_from.slerp(s, quaternion_to))
+            self.add(start + duration * k / samples, RigidTransform(R, p))
+
+
+def carry_time_scale(poses, frame_times, config: FlowGroundingConfig):
+    """The time scale of the carry: config.time_scale, or slower where the
+    video's motion would exceed the configured Cartesian speeds."""
+    scale = config.time_scale
+    for k in range(len(poses) - 1):
+        dt = frame_times[k + 1] - frame_times[k]
+        if dt <= 0:
+            continue
+        X_a, X_b = poses[k], poses[k + 1]
+        translation = float(np.linalg.norm(X_b.translation()
+                                           - X_a.translation()))
+        rotation = float(rotation_angle((X_b.rotation().matrix()
+                                         @ X_a.rotation().matrix().T)))
+        scale = max(scale, translation / (dt * config.max_translational_speed),
+                    rotation / (dt * config.max_rotational_speed))
+    return float(scale)
+
+
+def grasp_carry_path(X_WE_carry, carry_frames, fps: float, grasp: GraspChoice,
+                     config: FlowGroundingConfig):
+    """(times, X_WE, gripper schedule, path frames, time scale) of a grasp.
+
+    X_WE_carry[k] is the TCP at video frame carry_frames[k]; the first is
+    the grasp. Pre-grasp (t = 0, gripper open), approach, dwell while the
+    gripper closes, the carry at the video's pace times the time scale,
+    dwell while it opens, retreat.
+    """
+    X_WE_grasp = X_WE_carry[0]
+    X_WE_pre = _approach_pose(X_WE_grasp, config.approach_distance_m)
+    frame_times = np.asarray(carry_frames, dtype=np.float64) / fps
+    scale = carry_time_scale(X_WE_carry, frame_times, config)
+    path = _PathBuilder()
+    path.add(0.0, X_WE_pre)
+    path.add_segment(X_WE_pre, X_WE_grasp, config.approach_duration_s,
+                     config.approach_samples)
+    path.frames[-1] = int(carry_frames[0])
+    close_time = path.times[-1]
+    carry_start = close_time + config.close_duration_s
+    path.add(carry_start, X_WE_grasp)
+    for k in range(1, len(X_WE_carry)):
+        path.add(carry_start + scale * (frame_times[k] - frame_times[0]),
+                 X_WE_carry[k], int(carry_frames[k]))
+    open_time = path.times[-1]
+    path.add(open_time + config.open_duration_s, X_WE_carry[-1])
+    path.add_segment(X_WE_carry[-1],
+                     _approach_pose(X_WE_carry[-1],
+                                    config.retreat_distance_m),
+                     config.retreat_duration_s, 4)
+    gripper = GripperSchedule(
+        times=np.array([0.0, close_time, open_time]),
+        openings=np.array([grasp.pregrasp_opening,
+                           config.gripper_closed_opening_m,
+                           grasp.pregrasp_opening]))
+    return (np.array(path.times), tuple(path.poses), gripper, path.frames,
+            scale)
+
+
+def push_orientation(push_direction_W: np.ndarray) -> RotationMatrix:
+    """The TCP pointing down with its x axis along the (horizontal) push."""
+    x = np.array([push_direction_W[0], push_direction_W[1], 0.0])
+    if np.linalg.norm(x) < 1e-9:
+        x = np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    z = np.array([0.0, 0.0, -1.0])
+    y = np.cross(z, x)
+    return RotationMatrix(np.column_stack([x, y, z]))
+
+
+def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
+              support_height: float, config: FlowGroundingConfig):
+    """(times, X_WE, gripper, path frames, time scale) of a one-finger push.
+
+    The closed gripper's pushing point F (module notes) follows the
+    fingertip path p_W_tips (K x 3 at video frames tip_frames), set back by
+    the closed fingers' half-width along the push and kept high enough
+    that the fingertips clear the support. Pre-contact: back along the
+    push and up; then down to the first contact; the push; retreat up.
+    """
+    push = p_W_tips[-1] - p_W_tips[0]
+    push[2] = 0.0
+    R_WE = push_orientation(push)
+    x_push = R_WE.matrix()[:, 0]
+    # F is on the TCP's z axis ahead of the TCP; z points down, so the TCP
+    # sits push_point_ahead_of_tcp_m above F.
+    p_EF = np.array([0.0, 0.0, config.push_point_ahead_of_tcp_m])
+    lowest_F = (support_height + config.min_support_clearance_m
+                + config.fingertip_ahead_of_tcp_m
+                - config.push_point_ahead_of_tcp_m)
+    poses = []
+    for p_tip in p_W_tips:
+        p_F = p_tip - config.push_face_half_width_m * x_push
+        p_F[2] = max(p_F[2], lowest_F)
+        poses.append(RigidTransform(R_WE, p_F - R_WE.matrix() @ p_EF))
+    frame_times = np.asarray(tip_frames, dtype=np.float64) / fps
+    scale = carry_time_scale(poses, frame_times, config)
+    X_pre = RigidTransform(R_WE, poses[0].translation()
+                           - config.push_pre_contact_back_m * x_push
+                           + [0.0, 0.0, config.push_pre_contact_up_m])
+    X_behind = RigidTransform(R_WE, poses[0].translation()
+                              - config.push_pre_contact_back_m * x_push)
+    path = _PathBuilder()
+    path.add(0.0, X_pre)
+    path.add_segment(X_pre, X_behind, config.approach_duration_s,
+                     config.approach_samples)
+    path.add_segment(X_behind, poses[0], config.approach_duration_s / 2,
+                     config.approach_samples // 2 or 1)
+    path.frames[-1] = int(tip_frames[0])
+    start = path.times[-1]
+    for k in range(1, len(poses)):
+        path.add(start + scale * (frame_times[k] - frame_times[0]), poses[k],
+                 int(tip_frames[k]))
+    path.add_segment(poses[-1], RigidTransform(
+        R_WE, poses[-1].translation() + [0.0, 0.0,
+                                         config.retreat_distance_m]),
+        config.retreat_duration_s, 4)
+    closed = config.gripper_closed_opening_m
+    gripper = GripperSchedule(times=np.array([0.0]),
+                              openings=np.array([closed]))
+    return np.array(path.times), tuple(path.poses), gripper, path.frames, \
+        scale
+
+
+# ---------------------------------------------------------------------------
+# The pipeline.
+
+
+def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
+                       backends, observation, metric_depth, config, quality):
+    """(ObjectMotionEstimate or None, frame-0 points, reason).
+
+    The 2D tracker's tracks lifted here, or a 3D tracker's tracks."""
+    frame0 = video.frames[0]
+    queries = select_query_points(
+        frame0, masks[0], config.num_query_points,
+        config.query_min_distance_px, config.query_mask_erosion_px,
+        quality_level=config.query_quality_level)
+    quality["num_query_points"] = int(queries.shape[0])
+    if queries.shape[0] < config.min_visible_points:
+        return None, None, (
+            f"only {queries.shape[0]} trackable points on the object's "
+            f"eroded frame-0 mask; need at least {config.min_visible_points}")
+    tracker = backends.tracker
+    if isinstance(tracker, PointTracker):
+        tracks = tracker.track_points(video, queries, 0)
+        if tracks.tracks_px.shape[:2] != (video.num_frames,
+                                          queries.shape[0]):
+            raise GroundingError(
+                f"the point tracker returned tracks of shape "
+                f"{tracks.tracks_px.shape} for {queries.shape[0]} queries "
+                f"in {video.num_frames} frames")
+        tracks = visible_only_in_masks(tracks, masks,
+                                       config.mask_tolerance_px)
+        flow = object_flow_from_tracks(tracks.tracks_px, tracks.visibility,
+                                       object_depth, intrinsics)
+    elif isinstance(tracker, PointTracker3D):
+        depth = DepthResult(depth=metric_depth.astype(np.float32),
+                            is_metric=True, intrinsics=intrinsics)
+        result = tracker.track_points_3d(
+            video, object_prompt=prompt,
+            conditioning_observation=observation, depth=depth,
+            query_points_px=queries, query_frame_index=0)
+        flow = result.to_object_flow()
+    else:
+        raise GroundingError(f"the tracker {type(tracker).__name__} is "
+                             f"neither a PointTracker nor a PointTracker3D")
+    estimate = object_poses_from_flow(
+        flow, visibility_threshold=config.visibility_threshold,
+        min_visible_points=config.min_visible_points,
+        num_iterations=config.ransac_iterations,
+        inlier_threshold=config.ransac_inlier_threshold_m, rng=config.seed)
+    p_C0 = np.asarray(flow.points_C[0], dtype=np.float64)
+    visible0 = (np.asarray(flow.visibility[0]) > config.visibility_threshold
+                ) & np.all(np.isfinite(p_C0), axis=1)
+    p_C0 = p_C0[visible0]
+    if config.reanchor_grid_stride_px > 0:
+        stride = config.reanchor_grid_stride_px
+        eroded = erode_masks(masks[:1], config.query_mask_erosion_px)[0]
+        grid = np.zeros_like(eroded)
+        grid[::stride, ::stride] = eroded[::stride, ::stride]
+        rows, columns = np.nonzero(grid)
+        pixels = np.stack([columns, rows], axis=1).astype(np.float64)
+        extra = lift_pixels(pixels, sample_depth_bilinear(object_depth[0],
+                                                          pixels),
+                            intrinsics)
+        extra = extra[np.all(np.isfinite(extra), axis=1)]
+        p_C0 = np.vstack([p_C0, extra])
+    return estimate, p_C0, ""
+
+
+def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
+                     backends, config, quality):
+    """(HandFlowResult or None, HandTrack or None, reason)."""
+    if backends.hand is None or not config.hand_flow_enabled:
+        return None, None, "no hand estimator (hand flow disabled)"
+    track = backends.hand.estimate_hand_track(video, intrinsics=intrinsics)
+    if not isinstance(track, HandTrack) or track.keypoints_C.shape[0] != (
+            video.num_frames):
+        raise GroundingError("the hand estimator returned no HandTrack for "
+                             "every frame of the video")
+    non_prehensile = reference.mode == GroundingMode.NON_PREHENSILE
+    result = hand_flow_poses(
+        track, masks, object_depth, intrinsics,
+        mode="non_prehensile" if non_prehensile else "grasp",
+        contact_finger=reference.contact_finger if non_prehensile else None,
+        contact_pixel=reference.contact_pixel if non_prehensile else None,
+        epsilon=config.hand_epsilon,
+        projection_radius_px=config.hand_projection_radius_px,
+        scale_bounds=(config.hand_scale_min, config.hand_scale_max),
+        max_outside_fraction=config.hand_max_outside_fraction)
+    quality["hand_flow"] = {
+        "valid": result.valid, "reason": result.rejection_reason,
+        "contact_finger": result.contact_finger,
+        "frame_indices": [int(k) for k in result.frame_indices],
+        **{key: value for key, value in result.quality.items()
+           if isinstance(value, (bool, int, float, str, type(None)))}}
+    return result, track, result.rejection_reason
+
+
+def run_grounding(reference: ReferenceVideo, backends: GroundingBackends,
+                  config: FlowGroundingConfig | None = None, *,
+                  arm_model=None) -> GroundingResult:
+    """Grounds a reference video, keeping the intermediate results.
+
+    A video that cannot be grounded gives a rejected GroundedMotion with
+    the reason (bad input too: an empty mask, a one-frame video, all-NaN
+    depth, intrinsics that do not fit the images, a backend that fails);
+    `ground_reference_video` returns just the motion.
+    """
+    config = config or FlowGroundingConfig()
+    if reference is None or reference.id == 0:
+        return GroundingResult(GroundedMotion.empty())
+    result = GroundingResult(GroundedMotion.empty())
+    quality = {"grounding_mode": reference.mode.value,
+               "track_object": reference.action.track_object,
+               "theta_max_deg": config.theta_max_deg,
+               "seconds": result.seconds}
+    start = time.perf_counter()
+    try:
+        motion = _ground(reference, backends, config, arm_model, result,
+                         quality)
+    except GroundingRejection as rejection:
+        motion = GroundedMotion.rejected(reference.id, rejection.reason,
+                                         rejection.source, quality)
+    except (GroundingError, BackendError, ValueError) as error:
+        # Bad input or a backend that refused it: a rejection that names
+        # the cause, never a crash of the diagram.
+        motion = GroundedMotion.rejected(
+            reference.id, f"bad input: {type(error).__name__}: {error}",
+            quality=quality)
+    result.seconds["total"] = time.perf_counter() - start
+    result.motion = motion
+    return result
+
+
+def ground_reference_video(reference: ReferenceVideo,
+                           backends: GroundingBackends,
+                           config: FlowGroundingConfig | None = None, *,
+                           arm_model=None) -> GroundedMotion:
+    """The grounded motion of a reference video (see the module notes).
+
+    A function of the reference (video, action, observation, mode) and of
+    the backends: the same input gives the same motion. `arm_model` (an
+    ArmControlModel) enables the inverse-kinematics check of the grasps.
+    The motion's id is the reference's.
+    """
+    return run_grounding(reference, backends, config,
+                         arm_model=arm_model).motion
+
+
+def _timed(seconds: dict, key: str, start: float) -> float:
+    now = time.perf_counter()
+    seconds[key] = seconds.get(key, 0.0) + now - start
+    return now
+
+
+def _ground(reference, backends, config, arm_model, result, quality):
+    video, observation = reference.video, reference.observation
+    seconds = result.seconds
+    if video.num_frames < 2:
+        raise GroundingRejection(
+            f"the video has {video.num_frames} frame(s); grounding needs at "
+            f"least 2 (a motion)")
+    intrinsics = video_intrinsics(video, observation)
+    result.intrinsics = intrinsics
+    height, width = video.frames.shape[1:3]
+    clock = time.perf_counter()
+
+    # Segmentation of the track object (and the hand, for calibration).
+    masks = backends.segmenter.segment(
+        video, reference.action.track_object,
+        conditioning_observation=observation).masks
+    if masks.shape != (video.num_frames, height, width):
+        raise GroundingRejection(
+            f"the segmenter's masks are {masks.shape}, not "
+            f"{video.num_frames}x{height}x{width}")
+    hand_mask0 = None
+    try:
+        hand_mask0 = backends.segmenter.segment(
+            video, "hand", conditioning_observation=observation).masks[0]
+        if hand_mask0.shape != (height, width):
+            hand_mask0 = None
+    except ValueError:
+        pass  # a segmenter that knows no hand: the consistency mask stays
+    clock = _timed(seconds, "segmentation", clock)
+    if not np.any(masks[0]):
+        raise GroundingRejection(
+            f"empty mask: the segmenter found no "
+            f"'{reference.action.track_object}' in frame 0")
+
+    # Depth, calibrated on frame 0 against the real sensor.
+    mask = calibration_mask(video, observation, hand_mask0,
+                            config.frame0_consistency_threshold)
+    try:
+        metric_depth, calibration = metric_depth_of_video(
+            video, observation, backends.depth, intrinsics, mask, config)
+    except GroundingError as error:
+        raise GroundingRejection(f"depth calibration failed: {error}")
+    result.depth_calibration = calibration
+    if calibration is not None:
+        quality["depth_calibration"] = {
+            "method": calibration.method, "scale": calibration.scale,
+            "offset_m": calibration.offset,
+            "inlier_fraction": calibration.inlier_fraction,
+            "residual_rms_m": calibration.residual_rms,
+            "num_valid": calibration.num_valid}
+    object_depth = smooth_depth_in_masks(
+        metric_depth, masks, config.depth_smoothing_radius_px,
+        config.depth_mask_erosion_px)
+    clock = _timed(seconds, "depth", clock)
+    if not np.any(np.isfinite(object_depth[0])):
+        raise GroundingRejection(
+            "no valid depth on the object's frame-0 mask")
+
+    # Object flow, unless the step is a push (forced hand flow).
+    estimate = None
+    object_reason = "not computed (non-prehensile step: hand flow forced)"
+    motions_C = None
+    if reference.mode != GroundingMode.NON_PREHENSILE:
+        estimate, p_C0, object_reason = _object_flow_stage(
+            video, reference.action.track_object, intrinsics, masks,
+            object_depth, backends, observation, metric_depth, config,
+            quality)
+        clock = _timed(seconds, "object_flow", clock)
+        if estimate is not None:
+            quality["object_flow"] = estimate.quality()
+            motions_C = estimate.motions
+            if config.reanchor and p_C0.shape[0] >= config.min_visible_points:
+                grays = [to_grayscale(frame) for frame in video.frames]
+                reanchored = reanchor_object_motions(
+                    grays, object_depth, masks, intrinsics, p_C0,
+                    estimate.motions, estimate.valid, config)
+                motions_C = reanchored.motions
+                quality["reanchor"] = reanchored.quality()
+                # The switching rule judges the motion that would be
+                # executed, with the flow's validity per frame.
+                estimate = dc.replace(estimate, motions=motions_C)
+            clock = _timed(seconds, "reanchor", clock)
+    result.object_estimate = estimate
+    result.object_motions_C = motions_C
+
+    # The switching rule, and the hand flow when it is needed.
+    if estimate is not None:
+        decision = choose_motion_source_for_estimate(
+            estimate, theta_max_deg=config.theta_max_deg)
+    else:
+        decision = None
+    needs_hand = (reference.mode == GroundingMode.NON_PREHENSILE
+                  or (reference.mode == GroundingMode.AUTO
+                      and (decision is None or decision.switch_to_hand)))
+    hand, hand_reason = None, "not needed"
+    if needs_hand or (config.compute_hand_flow == "always"
+                      and reference.mode != GroundingMode.OBJECT_FLOW_ONLY):
+        hand, result.hand_track, hand_reason = _hand_flow_stage(
+            video, intrinsics, masks, object_depth, reference, backends,
+            config, quality)
+        clock = _timed(seconds, "hand_flow", clock)
+    result.hand_flow = hand
+    hand_valid = hand is not None and hand.valid
+
+    if reference.mode == GroundingMode.NON_PREHENSILE:
+        quality["switch"] = {"selected_flow": "hand", "switch_to_hand": True,
+                             "reason": "non-prehensile step: hand flow "
+                                       "forced"}
+        if not hand_valid:
+            raise GroundingRejection(f"hand flow rejected: {hand_reason}",
+                                     MotionSourceKind.HAND)
+        return _push_motion(reference, hand, config, arm_model, quality)
+    if decision is None:
+        quality["switch"] = {
+            "selected_flow": "hand" if hand_valid else "none",
+            "switch_to_hand": True, "object_flow_valid": False,
+            "reason": f"object flow invalid ({object_reason})"}
+        if reference.mode == GroundingMode.OBJECT_FLOW_ONLY or not hand_valid:
+            raise GroundingRejection(
+                f"object flow invalid: {object_reason}"
+                + ("" if reference.mode == GroundingMode.OBJECT_FLOW_ONLY
+                   else f"; hand flow invalid: {hand_reason}"))
+        source = MotionSourceKind.HAND
+    else:
+        if reference.mode == GroundingMode.OBJECT_FLOW_ONLY:
+            # NovaFlow: object flow only, never switching.
+            final = decision
+            if not decision.object_flow_valid:
+                quality["switch"] = decision.to_dict()
+                raise GroundingRejection(
+                    f"object flow invalid (object flow only): "
+                    f"{decision.reason}", MotionSourceKind.OBJECT)
+            source = MotionSourceKind.OBJECT
+            quality["switch"] = {**decision.to_dict(),
+                                 "selected_flow": "object",
+                                 "reason": "object flow only (NovaFlow): "
+                                           + decision.reason}
+        else:
+            final = choose_motion_source_for_estimate(
+                estimate, theta_max_deg=config.theta_max_deg,
+                hand_flow_valid=(hand_valid if decision.switch_to_hand
+                                 else None))
+            quality["switch"] = final.to_dict()
+            if final.choice == MotionSourceKind.NONE:
+                raise GroundingRejection(
+                    f"{final.reason} (hand flow: {hand_reason})")
+            source = final.choice
+        result.decision = final
+    quality["selected_flow"] = source.value
+    return _grasp_motion(reference, source, estimate, hand, masks,
+                         backends.grasp, config, arm_model, quality, result)
+
+
+def _grasp_motion(reference, source, estimate, hand, masks, proposer,
+                  config, arm_model, quality, result):
+    """The grasp-carry-release motion along the selected flow's path."""
+    video, observation = reference.video, reference.observation
+    clock = time.perf_counter()
+    X_WC = observation.X_WC
+    if source == MotionSourceKind.OBJECT:
+        frames = np.flatnonzero(estimate.valid)
+        motions = result.object_motions_C[frames]
+    else:
+        # The hand carries the object: its motion from the onset moves the
+        # object's frame-0 pose (the object is still at rest at the onset,
+        # having just been touched).
+        frames = hand.frame_indices
+        motions = hand.motions
+    first, last = _trim_static(motions, frames, config)
+    keep = (frames >= first) & (frames <= last)
+    frames, motions = frames[keep], motions[keep]
+    # Relative to the first carried frame (the grasp).
+    motions = motions @ inverse_rigid(motions[0])[np.newaxis]
+    object_points_W = observation_object_cloud(observation, masks[0])
+    if object_points_W.shape[0] < 20:
+        raise GroundingRejection(
+            f"only {object_points_W.shape[0]} points of the object in the "
+            f"observation's depth; too few to grasp", source)
+    X_WO0 = object_frame_from_points(object_points_W)
+    result.X_WO_initial = X_WO0
+    X_WO_path = world_body_poses(motions, X_WC, X_WO0)
+    path_span = max(float(np.linalg.norm(X.translation()
+                                         - X_WO0.translation()))
+                    for X in X_WO_path)
+    scene_points_W = observation_scene_cloud(
+        observation, X_WO0.translation(), path_span + 0.3,
+        config.scene_voxel_m)
+    grasp = select_grasp(object_points_W, scene_points_W, X_WO_path,
+                         proposer, config, arm_model)
+    _timed(result.seconds, "grasp", clock)
+    quality["grasp"] = {
+        "success": grasp.success, "reason": grasp.reason,
+        "score": grasp.score, "width_m": grasp.width,
+        "pregrasp_opening_m": grasp.pregrasp_opening,
+        "candidates_checked": grasp.candidates_checked,
+        "rejections": list(grasp.rejections[:10])}
+    if not grasp.success:
+        raise GroundingRejection(grasp.reason, source)
+    result.X_OE = grasp.X_OE
+    quality["grasp"]["X_OE"] = _pose_summary(grasp.X_OE)
+    X_WE_carry = [X_WO.multiply(grasp.X_OE) for X_WO in X_WO_path]
+    times, X_WE, gripper, path_frames, scale = grasp_carry_path(
+        X_WE_carry, frames, video.fps, grasp, config)
+    quality.update({
+        "frame_indices": [int(k) for k in frames],
+        "path_frame_indices": path_frames, "time_scale": scale,
+        "fps": float(video.fps)})
+    return GroundedMotion(
+        id=reference.id, source=source, valid=True, times=times, X_WE=X_WE,
+        gripper=gripper, X_OE=grasp.X_OE, quality=quality)
+
+
+def _push_motion(reference, hand, config, arm_model, quality):
+    """The one-finger push of a non-prehensile step."""
+    observation = reference.observation
+    X_WC = observation.X_WC
+    frames = hand.frame_indices
+    p_C_tips = hand.X_CH[:, :3, 3]
+    p_W_tips = X_WC.multiply(p_C_tips.T).T
+    if config.support_height_m is not None:
+        support = config.support_height_m
+    else:
+        scene = observation_scene_cloud(observation, p_W_tips[0], 0.25,
+                                        config.scene_voxel_m)
+        below = scene[scene[:, 2] < p_W_tips[0][2]] if scene.shape[0] else (
+            scene)
+        support = (float(np.percentile(below[:, 2], 50)) if below.shape[0]
+                   >= 20 else float(p_W_tips[:, 2].min()) - 0.02)
+    times, X_WE, gripper, path_frames, scale = push_path(
+        p_W_tips, frames, reference.video.fps, support, config)
+    why = check_pose_sequence(X_WE, [0.0] * len(X_WE), None, None, support,
+                              config, arm_model)
+    if why:
+        raise GroundingRejection(f"the push cannot be executed: {why}",
+                                 MotionSourceKind.HAND)
+    quality.update({
+        "selected_flow": "hand", "frame_indices": [int(k) for k in frames],
+        "path_frame_indices": path_frames, "time_scale": scale,
+        "fps": float(reference.video.fps), "support_height_m": support,
+        "push_point_ahead_of_tcp_m": config.push_point_ahead_of_tcp_m})
+    return GroundedMotion(
+        id=reference.id, source=MotionSourceKind.HAND, valid=True,
+        times=times, X_WE=X_WE, gripper=gripper, X_OE=None, quality=quality)
+
+
+
+# ---------------------------------------------------------------------------
+# NovaPlan's relative_ee_transforms.npy convention (interop 2.2).
+
+
+def grounded_motion_to_relative_ee_transforms(
+        motion: GroundedMotion, X_WC: RigidTransform, *,
+        video_frames_only: bool = True):
+    """(deltas K x 4 x 4, frame indices K) of a grounded motion.
+
+    NovaPlan's file holds the camera-frame, left-multiplicative adjacent
+    deltas of the path from the start of execution (entry 0 identity).
+    With `video_frames_only` the poses are those of video frames (the
+    carry, at quality["path_frame_indices"] >= 0; the approach, dwell and
+    retreat the grounding adds have no frame) and the indices are their
+    video frames; otherwise every pose, indexed 0..N-1.
+    """
+    if not motion.valid:
+        raise GroundingError(f"GroundedMotion {motion.id} was rejected: "
+                             f"{motion.rejection_reason}")
+    poses = list(motion.X_WE)
+    if video_frames_only:
+        path_frames = np.asarray(motion.quality.get("path_frame_indices",
+                                                    []), dtype=np.int64)
+        if path_frames.size != len(poses):
+            raise GroundingError(
+                "GroundedMotion.quality has no path_frame_indices for its "
+                "poses; use video_frames_only=False")
+        chosen = np.flatnonzero(path_frames >= 0)
+        indices = path_frames[chosen]
+        poses = [poses[k] for k in chosen]
+    else:
+        indices = np.arange(len(poses), dtype=np.int64)
+    if indices.size == 0 or np.any(np.diff(indices) <= 0):
+        raise GroundingError(
+            f"the motion's video frame indices {indices.tolist()} are not "
+            f"strictly increasing")
+    deltas = world_poses_to_camera_deltas(
+        np.array([X.GetAsMatrix4() for X in poses]), X_WC)
+    return deltas, indices.astype(np.int64)
+
+
+def grounded_motion_from_relative_ee_transforms(
+        deltas, frame_indices, X_WC: RigidTransform,
+        X_WE_start: RigidTransform, *, id: int,
+        source=MotionSourceKind.OBJECT, fps: float = 16.0,
+        time_scale: float = 1.0, gripper: GripperSchedule | None = None,
+        quality: dict | None = None) -> GroundedMotion:
+    """A GroundedMotion from NovaPlan's relative_ee_transforms.
+
+    The path is executed from X_WE_start (interop 2.4: X_WE[k] =
+    X_WC delta[k] X_CW X_WE[k-1]); the times are the frame indices over
+    `fps`, from the first, times `time_scale`.
+    """
+    indices = np.asarray(frame_indices, dtype=np.float64).reshape(-1)
+    array = np.asarray(deltas, dtype=np.float64)
+    if array.ndim != 3 or array.shape[0] != indices.size:
+        raise GroundingError(
+            f"{array.shape[0] if array.ndim == 3 else array.shape} deltas "
+            f"but {indices.size} frame indices")
+    if np.any(np.diff(indices) <= 0):
+        raise GroundingError("frame_indices must be strictly increasing")
+    poses = world_poses_from_camera_deltas(array, X_WC, X_WE_start)
+    times = (indices - indices[0]) / float(fps) * float(time_scale)
+    quality = dict(quality or {})
+    quality.setdefault("frame_indices", [int(k) for k in indices])
+    return GroundedMotion(id=id, source=MotionSourceKind(source), valid=True,
+                          times=times, X_WE=tuple(poses), gripper=gripper,
+                          quality=quality)
+
+
+def object_motions_to_relative_transforms(motions_C) -> np.ndarray:
+    """Adjacent deltas of object motions T_0t (execution_step.npz's
+    object_motion_relative_transforms): delta[t] = T_0t T_0(t-1)^-1."""
+    motions = np.asarray(motions_C, dtype=np.float64)
+    deltas = np.empty_like(motions)
+    deltas[0] = np.eye(4)
+    deltas[1:] = motions[1:] @ inverse_rigid(motions[:-1])
+    return deltas
+
+
+def relative_transforms_to_object_motions(deltas) -> np.ndarray:
+    """The inverse of object_motions_to_relative_transforms (T_00 = I)."""
+    return relative_to_absolute_transforms(deltas)
+
+
+# ---------------------------------------------------------------------------
+# The system.
+
+
+def _same_reference(a: ReferenceVideo, b: ReferenceVideo) -> bool:
+    """True when two references with the same id carry the same request
+    (the contracts are immutable, so shared objects mean equal content)."""
+    return a is b or (
+        a.id == b.id and a.video is b.video
+        and a.observation is b.observation and a.action == b.action
+        and a.mode == b.mode and a.contact_finger == b.contact_finger
+        and a.contact_pixel == b.contact_pixel)
+
+
+class FlowGrounding(LeafSystem):
+    """The grounding stage: a reference video in, a grounded motion out.
+
+    Input port `reference_video` (abstract ReferenceVideo: the chosen
+    rollout, its action, the real observation it was conditioned on, whose
+    X_WC is the camera pose, and the grounding mode). Output port
+    `grounded_motion` (abstract GroundedMotion, with the reference's id):
+    GroundedMotion.empty() for the empty reference (id 0), else the result
+    of ground_reference_video, valid or rejected with its reason.
+
+    Grounding a video takes seconds, so the answer is cached by reference
+    (the last `cache_size` ids): repeated evaluations for the same
+    reference, in any context, are free. `arm_model` (an ArmControlModel,
+    e.g. station.MakeArmControlModel) enables the inverse-kinematics check
+    of the grasps. `num_groundings` counts the pipeline runs (for tests).
+    """
+
+    def __init__(self, backends: GroundingBackends,
+                 config: FlowGroundingConfig | None = None, *,
+                 arm_model=None, cache_size: int = 8):
+        super().__init__()
+        self._backends = backends
+        self._config = config or FlowGroundingConfig()
+        self._config.validate()
+        self._arm_model = arm_model
+        self._cache_size = max(int(cache_size), 1)
+        self._cache = collections.OrderedDict()
+        self.num_groundings = 0
+        self._reference = self.DeclareAbstractInputPort(
+            "reference_video", AbstractValue.Make(ReferenceVideo.empty()))
+        self.DeclareAbstractOutputPort(
+            "grounded_motion",
+            lambda: AbstractValue.Make(GroundedMotion.empty()),
+            self._calc_grounded_motion,
+            prerequisites_of_calc={self._reference.ticket()})
+
+    @property
+    def config(self) -> FlowGroundingConfig:
+        return self._config
+
+    def grounding_result(self, reference: ReferenceVideo):
+        """The cached GroundingResult of a reference (None if not seen)."""
+        entry = self._cache.get(reference.id)
+        if entry is not None and _same_reference(entry[0], reference):
+            return entry[1]
+        return None
+
+    def _calc_grounded_motion(self, context, output):
+        reference = self._reference.Eval(context)
+        if not isinstance(reference, ReferenceVideo):
+            raise TypeError(f"FlowGrounding: reference_video must be a "
+                            f"ReferenceVideo, got "
+                            f"{type(reference).__name__}")
+        if reference.id == 0:
+            output.set_value(GroundedMotion.empty())
+            return
+        result = self.grounding_result(reference)
+        if result is None:
+            result = run_grounding(reference, self._backends, self._config,
+                                   arm_model=self._arm_model)
+            self.num_groundings += 1
+            self._cache[reference.id] = (reference, result)
+            self._cache.move_to_end(reference.id)
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        output.set_value(result.motion)
