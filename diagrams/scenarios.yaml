@@ -17,9 +17,10 @@ Station: &Station
     scene_camera:
       camera:
         name: scene_camera
-        # A D455 at its 640x360 profile (1280x720 is the default of the
-        # HighRes scenario); 87 degrees horizontal field of view with square
-        # pixels gives 56.2 degrees vertical (the datasheet says 58).
+        # A D455 at its 640x360 profile, 10 Hz (the CameraDriver default is
+        # the D455's 1280x720 at 30 Hz; see StationHighRes); 87 degrees
+        # horizontal field of view with square pixels gives 56.2 degrees
+        # vertical (the datasheet says 58).
         width: 640
         height: 360
         focal: !FovDegrees { x: 87.0 }
@@ -33,6 +34,16 @@ Station: &Station
         X_PB:
           base_frame: d455::d455_color_optical
       depth_noise: {}
+
+# The same station with the camera at the D455's default 1280x720, 30 Hz.
+StationHighRes:
+  <<: *Station
+  cameras:
+    scene_camera:
+      camera:
+        name: scene_camera
+        X_PB:
+          base_frame: d455::d455_color_optical
 
 # The scripted pick-and-place: the station plus one textured block on the
 # table (the demo sets its seeded start pose) and three more as clutter.

@@ -111,11 +111,24 @@ class DepthNoiseConfig:
     enabled: bool = True
 
 
+def d455_camera_config() -> CameraConfig:
+    """A RealSense D455 at its default 1280x720 depth profile.
+
+    87 degrees horizontal field of view (hardware.md section 5) with square
+    pixels, which gives 56.2 degrees vertical (the datasheet says 58); depth
+    is rendered and then passed through the D455 depth model.
+    """
+    return CameraConfig(width=1280, height=720,
+                        focal=CameraConfig.FovDegrees(x=87.0), fps=30.0,
+                        clipping_near=0.05, clipping_far=10.0, z_near=0.1,
+                        z_far=8.0, rgb=True, depth=True)
+
+
 @dc.dataclass
 class CameraDriver:
     """A camera: Drake's CameraConfig plus the sensor's depth model."""
 
-    camera: CameraConfig = dc.field(default_factory=CameraConfig)
+    camera: CameraConfig = dc.field(default_factory=d455_camera_config)
     depth_noise: DepthNoiseConfig = dc.field(
         default_factory=DepthNoiseConfig)
 

@@ -72,6 +72,16 @@ class TestLoading(unittest.TestCase):
             FR3_Q_READY, [0, -math.pi / 4, 0, -3 * math.pi / 4, 0,
                           math.pi / 2, math.pi / 4])
 
+    def test_camera_default_is_the_d455_profile(self):
+        """A camera given only its name and mount is a 1280x720 D455."""
+        scenario = load_scenario(filename="scenarios.yaml",
+                                 scenario_name="StationHighRes")
+        camera = scenario.cameras["scene_camera"].camera
+        self.assertEqual((camera.width, camera.height, camera.fps),
+                         (1280, 720, 30.0))
+        self.assertEqual(camera.focal.x, 87.0)
+        self.assertTrue(camera.depth)
+
     def test_scenario_files_are_found_by_name(self):
         """Scenario files resolve by bare name, with or without .yaml."""
         self.assertEqual(find_scenario_file("scenarios"),

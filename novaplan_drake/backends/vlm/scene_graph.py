@@ -76,10 +76,11 @@ BIN_COLOURS = ("red", "blue", "yellow")
 KINDS = ("block", "bin")
 
 # The hand a video model draws (hand_model.SKIN_RGBA ~ RGB(222, 171, 140)):
-# an orange hue at low saturation, brighter than the shaded table.
-SKIN_HUE = (2, 22)
-SKIN_SATURATION = (45, 145)
-SKIN_MIN_VALUE = 110
+# OpenCV hue 11 at saturation ~94 whether lit or shaded; the oak table is
+# hue 15-16 at saturation ~122, the palette blocks saturation >= 150.
+SKIN_HUE = (4, 13)
+SKIN_SATURATION = (55, 118)
+SKIN_MIN_VALUE = 45
 
 SUPPORT_TABLE = "table"
 SUPPORT_UNKNOWN = "unknown"
