@@ -3,6 +3,8 @@
     novaplan demo pick-place [--headless] [--seed N] [--record F] [--json]
     novaplan imagine --action TEXT [--rollouts N] --out DIR
     novaplan bench station [--json]
+    novaplan bench tasks --task all --method novaplan,novaflow --out DIR
+    novaplan bench report DIR [--json]
     novaplan station run --scenario-file F --scenario-name N
 
 Every subcommand that produces a result prints it as one JSON object on the
@@ -70,6 +72,16 @@ def _bench_video(args) -> int:
     _print_result(run_video_benchmark(rollouts=args.rollouts,
                                       workers=args.workers), args.json)
     return 0
+
+
+def _bench_tasks(args) -> int:
+    from novaplan_drake.bench.tasks import run_bench_tasks_command
+    return run_bench_tasks_command(args)
+
+
+def _bench_report(args) -> int:
+    from novaplan_drake.bench.report import run_bench_report_command
+    return run_bench_report_command(args)
 
 
 def _station_run(args) -> int:
@@ -197,6 +209,20 @@ def make_parser() -> argparse.ArgumentParser:
     video.add_argument("--workers", type=int, default=2)
     video.add_argument("--json", action="store_true")
     video.set_defaults(handler=_bench_video)
+
+    # The task benchmark (docs in novaplan_drake/bench/tasks.py, report.py).
+    from novaplan_drake.bench.report import add_bench_report_arguments
+    from novaplan_drake.bench.tasks import add_bench_tasks_arguments
+    bench_tasks = benches.add_parser(
+        "tasks", help="run the episode grid (task x method x severity x "
+                      "trial) in parallel into --out; resumable")
+    add_bench_tasks_arguments(bench_tasks)
+    bench_tasks.set_defaults(handler=_bench_tasks)
+    bench_report = benches.add_parser(
+        "report", help="tables (Wilson intervals), CSV and figures of a "
+                       "bench tasks folder")
+    add_bench_report_arguments(bench_report)
+    bench_report.set_defaults(handler=_bench_report)
 
     station_command = commands.add_parser(
         "station", help="build and run the station alone")

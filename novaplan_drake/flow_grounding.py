@@ -105,8 +105,9 @@ from novaplan_drake.grounding.errors import GroundingError
 from novaplan_drake.grounding.hand import HandFlowResult, hand_flow_poses
 from novaplan_drake.grounding.rigid import (
     ObjectMotionEstimate,
-    fit_rigid_transform_ransac,
+    homogeneous,
     inverse_rigid,
+    kabsch,
     object_poses_from_flow,
     rotation_angle,
 )
@@ -164,8 +165,13 @@ class FlowGroundingConfig:
     min_valid_depth_pixels: int = 500
     # Frame-0 pixels whose grey level differs from the observation's by
     # more than this are left out of the calibration (a hand or a
-    # generation artifact in frame 0), 0..255 (0 disables).
+    # generation artifact in frame 0: neither is in the real frame),
+    # 0..255 (0 disables).
     frame0_consistency_threshold: float = 40.0
+    # Also leave out the segmenter's mask of this prompt in frame 0 (e.g.
+    # "hand"; empty: only the consistency check above, which already
+    # removes a hand, at no extra segmentation of the whole video).
+    calibration_exclude_prompt: str = ""
     seed: int = 0
 
     # --- object flow
@@ -193,7 +199,6 @@ class FlowGroundingConfig:
     # predicted pixel agrees with its predicted depth to this, m.
     reanchor_depth_tolerance_m: float = 0.005
     reanchor_inlier_threshold_m: float = 0.005
-    reanchor_ransac_iterations: int = 200
     reanchor_window_px: int = 21
     reanchor_pyramid_levels: int = 2
     reanchor_forward_backward_px: float = 0.5
@@ -383,6 +388,7 @@ class GroundingResult:
     depth_calibration: DepthCalibration | None = None
     object_estimate: ObjectMotionEstimate | None = None
     object_motions_C: np.ndarray | None = None
+    flow_motions_C: np.ndarray | None = None
     decision: FlowSwitchDecision | None = None
     hand_flow: HandFlowResult | None = None
     hand_track: HandTrack | None = None
@@ -416,6 +422,35 @@ def _mask_box(mask: np.ndarray, margin: int):
             min(int(columns[-1]) + margin + 1, width))
 
 
+class _CroppedDepth:
+    """An object-only depth image cropped to its finite pixels.
+
+    Sampling the crop gives what sampling the whole image would (outside
+    the crop it is all holes), at the cost of the crop: the grounding
+    samples each frame's depth many times, and a 720p frame is 0.9 M
+    pixels that sample_depth_bilinear would otherwise convert and scan.
+    """
+
+    def __init__(self, depth_image: np.ndarray, margin: int = 2):
+        finite = np.isfinite(depth_image)
+        box = _mask_box(finite, margin)
+        if box is None:
+            self.box = None
+            self.image = None
+        else:
+            r0, r1, c0, c1 = box
+            self.box = box
+            self.image = np.asarray(depth_image[r0:r1, c0:c1],
+                                    dtype=np.float64)
+
+    def sample(self, pixels_uv: np.ndarray) -> np.ndarray:
+        pixels = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+        if self.box is None:
+            return np.full(pixels.shape[0], np.nan)
+        r0, _, c0, _ = self.box
+        return sample_depth_bilinear(self.image, pixels - [c0, r0])
+
+
 def _project(points_C: np.ndarray, intrinsics: CameraIntrinsics):
     """Pixels of points (N x 3) with z > 0 (others NaN)."""
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -436,6 +471,24 @@ def _voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     keys = np.floor(points / voxel).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     return points[np.sort(first)]
+
+
+class _Stopwatch:
+    """Adds the seconds spent in a `with` block to seconds[key]."""
+
+    def __init__(self, seconds: dict | None, key: str):
+        self._seconds = seconds
+        self._key = key
+
+    def __enter__(self):
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exception):
+        if self._seconds is not None:
+            self._seconds[self._key] = (self._seconds.get(self._key, 0.0)
+                                        + time.perf_counter() - self._start)
+        return False
 
 
 def _json_float(value) -> float | None:
@@ -497,7 +550,8 @@ def calibration_mask(video, observation: Observation,
 
 def metric_depth_of_video(video, observation: Observation, depth_backend,
                           intrinsics: CameraIntrinsics, mask: np.ndarray,
-                          config: FlowGroundingConfig):
+                          config: FlowGroundingConfig,
+                          seconds: dict | None = None):
     """(metric depth T x H x W float32 on the video grid, calibration).
 
     Relative depth is calibrated on frame 0 against the observation's
@@ -507,8 +561,9 @@ def metric_depth_of_video(video, observation: Observation, depth_backend,
     all-NaN, the wrong number of frames).
     """
     num_frames, height, width = video.frames.shape[:3]
-    result = depth_backend.estimate_depth(
-        video, conditioning_observation=observation)
+    with _Stopwatch(seconds, "backend_depth"):
+        result = depth_backend.estimate_depth(
+            video, conditioning_observation=observation)
     if not isinstance(result, DepthResult):
         raise GroundingError(f"the depth backend returned "
                              f"{type(result).__name__}, not a DepthResult")
@@ -537,7 +592,12 @@ def metric_depth_of_video(video, observation: Observation, depth_backend,
         calibration = calibrate_depth_affine(
             depth[0], sensor, num_iterations=config.calibration_iterations,
             rng=config.seed, **arguments)
-    return calibration.apply(depth).astype(np.float32), calibration
+    # In float32 and in place: a 41-frame 720p video is 38 M pixels, and
+    # DepthCalibration.apply would make a float64 copy of them.
+    metric = np.multiply(depth, np.float32(calibration.scale),
+                         dtype=np.float32)
+    metric += np.float32(calibration.offset)
+    return metric, calibration
 
 
 def smooth_depth_in_masks(depth: np.ndarray, masks: np.ndarray,
@@ -597,7 +657,7 @@ def object_flow_from_tracks(tracks_px: np.ndarray, visibility: np.ndarray,
     for frame in range(num_frames):
         pixels = tracks_px[frame].astype(np.float64)
         points[frame] = lift_pixels(
-            pixels, sample_depth_bilinear(object_depth[frame], pixels),
+            pixels, _CroppedDepth(object_depth[frame]).sample(pixels),
             intrinsics)
     visible = np.asarray(visibility, dtype=bool) & np.all(
         np.isfinite(points), axis=2)
@@ -624,6 +684,38 @@ def _local_normalise(gray: np.ndarray, valid: np.ndarray,
     normalised = 128.0 + 40.0 * (values - mean) / deviation
     normalised = np.where(valid, normalised, 128.0)
     return np.clip(normalised, 0.0, 255.0).astype(np.uint8)
+
+
+def _robust_kabsch(p_source: np.ndarray, p_target: np.ndarray,
+                   X_initial: np.ndarray, threshold: float,
+                   min_points: int):
+    """(X, number of inliers, inlier RMS) of target ~ X source, or None.
+
+    The start is already close, so no sampling is needed: the inliers are
+    the pairs within a shrinking bound of the current fit (three times the
+    median residual, then `threshold`), each round refit by Kabsch.
+    """
+    usable = np.all(np.isfinite(p_source), axis=1) & np.all(
+        np.isfinite(p_target), axis=1)
+    source, target = p_source[usable], p_target[usable]
+    if source.shape[0] < min_points:
+        return None
+    X = X_initial
+    residual = np.linalg.norm(_transform_points(X, source) - target, axis=1)
+    bound = max(3.0 * float(np.median(residual)), threshold)
+    for round_bound in (bound, threshold, threshold):
+        inliers = residual < round_bound
+        if np.count_nonzero(inliers) < min_points:
+            return None
+        R, t = kabsch(source[inliers], target[inliers])
+        X = homogeneous(R, t)
+        residual = np.linalg.norm(_transform_points(X, source) - target,
+                                  axis=1)
+    inliers = residual < threshold
+    if np.count_nonzero(inliers) < min_points:
+        return None
+    return X, int(np.count_nonzero(inliers)), float(
+        np.sqrt(np.mean(residual[inliers] ** 2)))
 
 
 @dc.dataclass(frozen=True)
@@ -684,7 +776,7 @@ def reanchor_object_motions(
               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     tolerance = config.reanchor_depth_tolerance_m
     gray0 = gray_frames[0].astype(np.float32)
-    depth0 = object_depth[0]
+    depth0 = _CroppedDepth(object_depth[0])
     margin = window + 8
     for frame in range(1, num_frames):
         if not valid[frame]:
@@ -706,12 +798,13 @@ def reanchor_object_motions(
             p_Ct = lift_pixels(pixels_t, depth_t[rows, columns], intrinsics)
             image_t = _local_normalise(gray_frames[frame][r0:r1, c0:c1],
                                        np.ones(depth_t.shape, bool))
+            cropped_t = _CroppedDepth(object_depth[frame])
             for _ in range(config.reanchor_iterations):
                 # The warped view: frame 0's grey level at each frame-t
                 # object pixel, where frame 0 saw the same surface point.
                 p_C0 = _transform_points(inverse_rigid(X_estimate), p_Ct)
                 pixels_0 = _project(p_C0, intrinsics)
-                z0 = sample_depth_bilinear(depth0, pixels_0)
+                z0 = depth0.sample(pixels_0)
                 with np.errstate(invalid="ignore"):
                     seen = np.abs(z0 - p_C0[:, 2]) < tolerance
                 map_u = np.full(depth_t.shape, -1.0, np.float32)
@@ -729,7 +822,7 @@ def reanchor_object_motions(
                 # Where the frame-0 points should be in frame t.
                 p_Ct_predicted = _transform_points(X_estimate, p_C0_points)
                 predicted = _project(p_Ct_predicted, intrinsics)
-                z_t = sample_depth_bilinear(object_depth[frame], predicted)
+                z_t = cropped_t.sample(predicted)
                 local = predicted - [c0, r0]
                 with np.errstate(invalid="ignore"):
                     usable = ((np.abs(z_t - p_Ct_predicted[:, 2]) < tolerance)
@@ -756,22 +849,19 @@ def reanchor_object_motions(
                            <= config.reanchor_forward_backward_px))
                 pixels_found = found[good] + [c0, r0]
                 p_Ct_found = lift_pixels(
-                    pixels_found,
-                    sample_depth_bilinear(object_depth[frame], pixels_found),
-                    intrinsics)
-                fit = fit_rigid_transform_ransac(
-                    p_C0_points[chosen[good]], p_Ct_found,
-                    min_visible_points=config.min_visible_points,
-                    num_iterations=config.reanchor_ransac_iterations,
-                    inlier_threshold=config.reanchor_inlier_threshold_m,
-                    rng=config.seed + frame)
-                if not fit.success:
+                    pixels_found, cropped_t.sample(pixels_found), intrinsics)
+                fit = _robust_kabsch(
+                    p_C0_points[chosen[good]], p_Ct_found, X_estimate,
+                    config.reanchor_inlier_threshold_m,
+                    config.min_visible_points)
+                if fit is None:
                     break
-                step = inverse_rigid(X_estimate) @ fit.X
-                X_estimate = fit.X
+                X_fit, inliers, rms = fit
+                step = inverse_rigid(X_estimate) @ X_fit
+                X_estimate = X_fit
                 method = "reanchored"
-                num_points[frame] = fit.num_inliers
-                residuals[frame] = fit.residual_rms
+                num_points[frame] = inliers
+                residuals[frame] = rms
                 if (float(rotation_angle(step[:3, :3]))
                         + float(np.linalg.norm(step[:3, 3]))
                         < config.reanchor_convergence):
@@ -1038,7 +1128,7 @@ def observation_scene_cloud(observation: Observation, centre_W: np.ndarray,
 
 def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                  X_WO_path, proposer, config: FlowGroundingConfig,
-                 arm_model=None) -> GraspChoice:
+                 arm_model=None, seconds: dict | None = None) -> GraspChoice:
     """The best grasp that works along the whole object path.
 
     The proposer's candidates (best first), each also tried turned half a
@@ -1047,9 +1137,10 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     the first that passes is taken.
     """
     X_WO0 = X_WO_path[0]
-    candidates = proposer.propose_grasps(
-        object_points_W, scene_points_W, X_FO=X_WO0,
-        max_grasps=config.max_grasp_candidates)
+    with _Stopwatch(seconds, "backend_grasp"):
+        candidates = proposer.propose_grasps(
+            object_points_W, scene_points_W, X_FO=X_WO0,
+            max_grasps=config.max_grasp_candidates)
     if not candidates:
         return GraspChoice(False, "the grasp proposer found no grasp on the "
                                   "object's points")
@@ -1251,7 +1342,8 @@ def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
 
 
 def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
-                       backends, observation, metric_depth, config, quality):
+                       backends, observation, metric_depth, config, quality,
+                       seconds=None):
     """(ObjectMotionEstimate or None, frame-0 points, reason).
 
     The 2D tracker's tracks lifted here, or a 3D tracker's tracks."""
@@ -1267,7 +1359,8 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
             f"eroded frame-0 mask; need at least {config.min_visible_points}")
     tracker = backends.tracker
     if isinstance(tracker, PointTracker):
-        tracks = tracker.track_points(video, queries, 0)
+        with _Stopwatch(seconds, "backend_tracker"):
+            tracks = tracker.track_points(video, queries, 0)
         if tracks.tracks_px.shape[:2] != (video.num_frames,
                                           queries.shape[0]):
             raise GroundingError(
@@ -1281,10 +1374,11 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
     elif isinstance(tracker, PointTracker3D):
         depth = DepthResult(depth=metric_depth.astype(np.float32),
                             is_metric=True, intrinsics=intrinsics)
-        result = tracker.track_points_3d(
-            video, object_prompt=prompt,
-            conditioning_observation=observation, depth=depth,
-            query_points_px=queries, query_frame_index=0)
+        with _Stopwatch(seconds, "backend_tracker"):
+            result = tracker.track_points_3d(
+                video, object_prompt=prompt,
+                conditioning_observation=observation, depth=depth,
+                query_points_px=queries, query_frame_index=0)
         flow = result.to_object_flow()
     else:
         raise GroundingError(f"the tracker {type(tracker).__name__} is "
@@ -1305,20 +1399,21 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
         grid[::stride, ::stride] = eroded[::stride, ::stride]
         rows, columns = np.nonzero(grid)
         pixels = np.stack([columns, rows], axis=1).astype(np.float64)
-        extra = lift_pixels(pixels, sample_depth_bilinear(object_depth[0],
-                                                          pixels),
-                            intrinsics)
+        extra = lift_pixels(
+            pixels, _CroppedDepth(object_depth[0]).sample(pixels), intrinsics)
         extra = extra[np.all(np.isfinite(extra), axis=1)]
         p_C0 = np.vstack([p_C0, extra])
     return estimate, p_C0, ""
 
 
 def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
-                     backends, config, quality):
+                     backends, config, quality, seconds=None):
     """(HandFlowResult or None, HandTrack or None, reason)."""
     if backends.hand is None or not config.hand_flow_enabled:
         return None, None, "no hand estimator (hand flow disabled)"
-    track = backends.hand.estimate_hand_track(video, intrinsics=intrinsics)
+    with _Stopwatch(seconds, "backend_hand"):
+        track = backends.hand.estimate_hand_track(video,
+                                                  intrinsics=intrinsics)
     if not isinstance(track, HandTrack) or track.keypoints_C.shape[0] != (
             video.num_frames):
         raise GroundingError("the hand estimator returned no HandTrack for "
@@ -1374,6 +1469,9 @@ def run_grounding(reference: ReferenceVideo, backends: GroundingBackends,
             reference.id, f"bad input: {type(error).__name__}: {error}",
             quality=quality)
     result.seconds["total"] = time.perf_counter() - start
+    result.seconds["backends"] = sum(
+        value for key, value in result.seconds.items()
+        if key.startswith("backend_"))
     result.motion = motion
     return result
 
@@ -1412,21 +1510,26 @@ def _ground(reference, backends, config, arm_model, result, quality):
     clock = time.perf_counter()
 
     # Segmentation of the track object (and the hand, for calibration).
-    masks = backends.segmenter.segment(
-        video, reference.action.track_object,
-        conditioning_observation=observation).masks
+    with _Stopwatch(seconds, "backend_segmenter"):
+        masks = backends.segmenter.segment(
+            video, reference.action.track_object,
+            conditioning_observation=observation).masks
     if masks.shape != (video.num_frames, height, width):
         raise GroundingRejection(
             f"the segmenter's masks are {masks.shape}, not "
             f"{video.num_frames}x{height}x{width}")
     hand_mask0 = None
-    try:
-        hand_mask0 = backends.segmenter.segment(
-            video, "hand", conditioning_observation=observation).masks[0]
-        if hand_mask0.shape != (height, width):
-            hand_mask0 = None
-    except ValueError:
-        pass  # a segmenter that knows no hand: the consistency mask stays
+    if config.calibration_exclude_prompt:
+        try:
+            with _Stopwatch(seconds, "backend_segmenter"):
+                hand_mask0 = backends.segmenter.segment(
+                    video, config.calibration_exclude_prompt,
+                    conditioning_observation=observation).masks[0]
+            if hand_mask0.shape != (height, width):
+                hand_mask0 = None
+        except ValueError:
+            pass  # a segmenter that knows no hand: the consistency check
+            # alone remains
     clock = _timed(seconds, "segmentation", clock)
     if not np.any(masks[0]):
         raise GroundingRejection(
@@ -1438,7 +1541,8 @@ def _ground(reference, backends, config, arm_model, result, quality):
                             config.frame0_consistency_threshold)
     try:
         metric_depth, calibration = metric_depth_of_video(
-            video, observation, backends.depth, intrinsics, mask, config)
+            video, observation, backends.depth, intrinsics, mask, config,
+            seconds)
     except GroundingError as error:
         raise GroundingRejection(f"depth calibration failed: {error}")
     result.depth_calibration = calibration
@@ -1465,11 +1569,12 @@ def _ground(reference, backends, config, arm_model, result, quality):
         estimate, p_C0, object_reason = _object_flow_stage(
             video, reference.action.track_object, intrinsics, masks,
             object_depth, backends, observation, metric_depth, config,
-            quality)
+            quality, seconds)
         clock = _timed(seconds, "object_flow", clock)
         if estimate is not None:
             quality["object_flow"] = estimate.quality()
             motions_C = estimate.motions
+            result.flow_motions_C = estimate.motions
             if config.reanchor and p_C0.shape[0] >= config.min_visible_points:
                 grays = [to_grayscale(frame) for frame in video.frames]
                 reanchored = reanchor_object_motions(
@@ -1498,7 +1603,7 @@ def _ground(reference, backends, config, arm_model, result, quality):
                       and reference.mode != GroundingMode.OBJECT_FLOW_ONLY):
         hand, result.hand_track, hand_reason = _hand_flow_stage(
             video, intrinsics, masks, object_depth, reference, backends,
-            config, quality)
+            config, quality, seconds)
         clock = _timed(seconds, "hand_flow", clock)
     result.hand_flow = hand
     hand_valid = hand is not None and hand.valid
@@ -1587,7 +1692,7 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         observation, X_WO0.translation(), path_span + 0.3,
         config.scene_voxel_m)
     grasp = select_grasp(object_points_W, scene_points_W, X_WO_path,
-                         proposer, config, arm_model)
+                         proposer, config, arm_model, result.seconds)
     _timed(result.seconds, "grasp", clock)
     quality["grasp"] = {
         "success": grasp.success, "reason": grasp.reason,

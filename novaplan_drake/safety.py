@@ -35,6 +35,7 @@ adapters around them.
 
 import dataclasses as dc
 import logging
+import math
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -225,14 +226,17 @@ class ArmSafetyLimits:
                 float(p_WT[axis]),
                 _range_text(self.workspace_lower[axis],
                             self.workspace_upper[axis], "m"), "m"))
-        step_translation = np.linalg.norm(
-            p_WT - X_WT_previous.translation()) / dt
-        step_rotation = (X_WT_previous.rotation().inverse()
-                         @ X_WT.rotation()).ToAngleAxis().angle() / dt
+        dp = p_WT - X_WT_previous.translation()
+        step_translation = math.sqrt(dp @ dp) / dt
+        # The angle of R_previous^T R, from its trace.
+        cosine = 0.5 * (np.sum(X_WT_previous.rotation().matrix()
+                               * X_WT.rotation().matrix()) - 1.0)
+        step_rotation = math.acos(min(1.0, max(-1.0, cosine))) / dt
+        w, v_tcp = V_WT[:3], V_WT[3:]
         speeds = (
-            ("translational speed", np.linalg.norm(V_WT[3:]),
+            ("translational speed", math.sqrt(v_tcp @ v_tcp),
              config.max_tcp_translational_speed, "m/s"),
-            ("rotational speed", np.linalg.norm(V_WT[:3]),
+            ("rotational speed", math.sqrt(w @ w),
              config.max_tcp_rotational_speed, "rad/s"),
             ("translational speed of the step from the last safe command",
              step_translation, config.max_tcp_translational_speed, "m/s"),
@@ -314,6 +318,23 @@ class _RefusalLog:
                             f"t={time:.3f} s: {'; '.join(shown)}; {action}")
 
 
+class _LatchingFilter(LeafSystem):
+    """A filter whose periodic update latches what it sent.
+
+    The state is a discrete vector, but the periodic event is an
+    unrestricted update: the plant's step is one too, so the latch is
+    computed from the same context as the command the plant receives (and
+    reuses its cached decision) rather than from the state after the step.
+    A forced update runs the same handler, for tests.
+    """
+
+    def _declare_periodic_update(self, period: float):
+        def update(context, state):
+            return self._update(context, state.get_mutable_discrete_state())
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, update)
+        self.DeclareForcedUnrestrictedUpdateEvent(update)
+
+
 @dc.dataclass(frozen=True)
 class CommandDecision:
     """What the command filter sends, and why."""
@@ -325,7 +346,7 @@ class CommandDecision:
     refusals: tuple = ()
 
 
-class CommandSafetyFilter(LeafSystem):
+class CommandSafetyFilter(_LatchingFilter):
     """Refuses unsafe joint commands and holds position instead.
 
     Input ports:
@@ -343,12 +364,10 @@ class CommandSafetyFilter(LeafSystem):
       - `mode` (1): a FilterMode value.
       - `decision` (abstract CommandDecision): the refusals, for tests.
 
-    The outputs feed through from the inputs (no delay); a periodic
-    discrete update at `config.period` latches the last safe command,
-    tracks the heartbeat, counts and logs refusals. The step checks assume
-    the outputs are read on that period's grid, as the plant step and the
-    command publisher do. (Discrete state, not abstract: an unrestricted
-    update every millisecond would copy the whole diagram's state.)
+    The outputs feed through from the inputs (no delay); a periodic update
+    at `config.period` latches the last safe command, tracks the heartbeat,
+    counts and logs refusals. The step checks assume the outputs are read
+    on that period's grid, as the plant step and the command publisher do.
     """
 
     def __init__(self, model: ArmControlModel,
@@ -389,10 +408,7 @@ class CommandSafetyFilter(LeafSystem):
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
-        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0,
-                                                self._update)
-        # The same handler on a forced trigger, for tests.
-        self.DeclareForcedDiscreteUpdateEvent(self._update)
+        self._declare_periodic_update(config.period)
 
     def limits(self) -> ArmSafetyLimits:
         return self._limits
@@ -421,31 +437,33 @@ class CommandSafetyFilter(LeafSystem):
                                tuple(refusals))
 
     def _calc_decision(self, context, output):
-        output.set_value(self._decide(context))
-
-    def _decide(self, context) -> CommandDecision:
         n = self._num_joints
-        x = self._discrete(context)
+        output.set_value(self._decide(
+            context.get_time(), self._discrete(context),
+            self._state.Eval(context)[:n], self._q.Eval(context),
+            self._v.Eval(context), self._a.Eval(context),
+            *(port.Eval(context) if port.HasValue(context) else None
+              for port in (self._ready, self._heartbeat))))
+
+    def _decide(self, time, x, q_measured, q, v, a, ready,
+                heartbeat) -> CommandDecision:
+        n = self._num_joints
         q_safe = np.array(x[:n])
         heartbeat_last, heartbeat_time = x[n], x[n + 1]
-        q_measured = np.array(self._state.Eval(context)[:n])
-        if (self._ready.HasValue(context)
-                and self._ready.Eval(context)[0] < 0.5):
+        q_measured = np.array(q_measured)
+        if ready is not None and ready[0] < 0.5:
             return self._hold(q_measured, q_measured, FilterMode.NOT_READY,
                               ())
-        if self._heartbeat.HasValue(context):
-            heartbeat = self._heartbeat.Eval(context)[0]
-            age = (0.0 if heartbeat != heartbeat_last
-                   else context.get_time() - heartbeat_time)
+        if heartbeat is not None:
+            age = (0.0 if heartbeat[0] != heartbeat_last
+                   else time - heartbeat_time)
             if age > self._config.watchdog_timeout:
                 refusal = Refusal(
                     "heartbeat age (watchdog)", "upstream", age,
                     f"{self._config.watchdog_timeout:.4f} s", "s")
                 return self._hold(q_safe, q_measured, FilterMode.WATCHDOG,
                                   [refusal])
-        q = np.array(self._q.Eval(context))
-        v = np.array(self._v.Eval(context))
-        a = np.array(self._a.Eval(context))
+        q, v, a = np.array(q), np.array(v), np.array(a)
         refusals = self._limits.check_joint_command(
             q, v, q_safe, q_measured, self._config.period)
         if refusals:
@@ -484,15 +502,14 @@ class TorqueDecision:
     refusals: tuple = ()
 
 
-class TorqueSafetyFilter(LeafSystem):
+class TorqueSafetyFilter(_LatchingFilter):
     """Keeps joint torques within the effort and torque-rate limits.
 
     Input ports: `actuation_requested` (n, the controller's torque),
     `robot_ready` (1, optional; see CommandSafetyFilter). Output ports:
     `actuation` (n), `refusal_count` (1), `mode` (1), `decision`
-    (abstract TorqueDecision). The output feeds through; a periodic
-    discrete update at `config.period` latches the torque sent, counts and
-    logs. Before the measurement is valid nothing is limited (nothing is
+    (abstract TorqueDecision). The output feeds through; a periodic update
+    at `config.period` latches the torque sent, counts and logs. Before the measurement is valid nothing is limited (nothing is
     sent), so the first valid torque is not rate-limited from garbage.
     """
 
@@ -523,9 +540,7 @@ class TorqueSafetyFilter(LeafSystem):
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
-        self.DeclarePeriodicDiscreteUpdateEvent(config.period, 0.0,
-                                                self._update)
-        self.DeclareForcedDiscreteUpdateEvent(self._update)
+        self._declare_periodic_update(config.period)
 
     def _discrete(self, context) -> np.ndarray:
         return context.get_discrete_state(self._state_index).get_value()

@@ -6,26 +6,28 @@ its pixels with the camera model of the frame it was conditioned on and the
 scene graph perceived there (with depth):
 
 - motion per object: an object is displaced in frame k when at least a
-  quarter of its frame-0 area (and 3 pixels) of its colour lies outside its
-  dilated frame-0 mask. A hand that covers an object removes pixels but
+  quarter of its visible area (and 3 pixels) lies outside its dilated
+  frame-0 mask. A hand that covers an object removes pixels but
   adds none, so occlusion is not motion. Objects of one colour (a block and
   its bin) are told apart by the bin's frame-0 region.
 - correct_object_moved: the track object is displaced at some frame and no
   other object is (1.0); other objects moved too (0.3); the track object
   never moved (0.0).
-- physically_plausible (no telekinesis): in every frame where the track
-  object moves (its position changes from the frame before, including the
-  onset), the skin-coloured hand is within `contact_px` of the object's
-  pixels in that frame or the one before; the score is the fraction of such
-  frames, halved if the object shakes after it came to rest.
+- physically_plausible (no telekinesis): the skin-coloured hand is within
+  `contact_px` of the object's pixels in the frame before it starts to
+  move (where it still stands), and in every later frame where it moves;
+  the score is 0 without contact at the onset, else the fraction of moving
+  frames with contact, halved if the object shakes after it came to rest.
 - flow_matches_action: the direction and length of the object's image
   displacement against those from its start to the projected sub-goal pose
   (cosine times a length ratio), halved when a carried object dips below
   the straight path (through the support).
 - final_frame_matches_subgoal: the last frame is perceived (2D, support
   hypotheses, the conditioning frame's scene graph as prior); the score is
-  exp(-(e / tolerance)^2) for the placement error e against the sub-goal
-  pose, times 0.2 if the object rests on something other than the target.
+  exp(-e^2 / (2 tolerance^2)) for the placement error e against the
+  sub-goal pose (relative to the target as seen in the same frame; the
+  tolerance is 12 mm or 3 pixels, whichever is larger), times 0.2 if the
+  object rests at another height.
 
 success needs every criterion at or above `success_min` (flow at half of
 it); score = 0.3 + 0.7 * mean on success and 0.2 * mean otherwise, so a
@@ -61,8 +63,10 @@ class RolloutJudgeConfig:
     displaced_fraction: float = 0.25
     # Contact: hand pixels within this many block widths of the object.
     contact_block_fraction: float = 0.35
-    # Placement error scale of final_frame_matches_subgoal (m).
+    # Placement error scale of final_frame_matches_subgoal: the larger of
+    # this (m) and this many pixels at the object.
     placement_tolerance: float = 0.012
+    placement_tolerance_px: float = 3.0
     # Every criterion at or above this for success (flow: half of it).
     success_min: float = 0.5
 
@@ -194,8 +198,10 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
         grown = cv2.dilate(first.astype(np.uint8), kernel) > 0
         flags = np.zeros(T, bool)
         for k in range(1, T):
-            outside = int((masks[k][name] & ~grown).sum())
-            flags[k] = outside >= max(3, config.displaced_fraction * area)
+            current = masks[k][name]
+            outside = int((current & ~grown).sum())
+            visible = min(area, int(current.sum()))
+            flags[k] = outside >= max(3, config.displaced_fraction * visible)
         displaced[name] = flags
     moved = tuple(n for n in names if displaced[n].any())
     others = tuple(n for n in moved if n != track)
@@ -227,13 +233,19 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
                 moving_frames.append(k)
     contacts = []
     for k in moving_frames:
-        # The hand touches the object in the frame it moves, or in the
-        # frame before (where it pushes off from).
-        contacts.append(
-            mask_distance(hands[k], masks[k][track]) <= contact_px
-            or mask_distance(hands[k - 1], masks[k - 1][track])
-            <= contact_px)
-    plausible = float(np.mean(contacts)) if contacts else 0.0
+        if k == onset:
+            # Before the object starts to move, the hand is at it, where it
+            # still stands (a hand that arrives with the object is not
+            # contact: the twin's telekinesis hand mimes above it).
+            touching = mask_distance(hands[k - 1], masks[k - 1][track]) \
+                <= contact_px
+        else:
+            touching = mask_distance(hands[k], masks[k][track]) \
+                <= contact_px
+        contacts.append(touching)
+    plausible = 0.0
+    if contacts and contacts[0]:
+        plausible = float(np.mean(contacts))
     rest = [c for c in centroids[-max(2, T // 5):] if c is not None]
     shaking = len(rest) >= 2 and float(np.std(np.array(rest), axis=0).max()) \
         > 0.12 * block_px
@@ -321,9 +333,20 @@ def _final_placement(frame, scene, action, goal, config):
         return 0.0, f"the {action.track_object} is not found in the last " \
                     f"frame"
     xy, bottom = goal
+    # Where the target is in this frame: the same estimator on the same
+    # pixels, so that their biases cancel.
+    target = final.get(action.target) if action.target else None
+    reference = scene.get(action.target) if action.target else None
+    if target is not None and reference is not None and np.all(
+            np.isfinite(target.position_W)) and np.linalg.norm(
+            target.xy - reference.xy) < 0.02:
+        xy = xy + (target.xy - reference.xy)
     error = float(np.linalg.norm(obj.xy - xy))
     level = abs(obj.bottom_z - bottom)
-    score = math.exp(-(error / config.placement_tolerance) ** 2)
+    tolerance = max(config.placement_tolerance,
+                    config.placement_tolerance_px
+                    * final.camera.metres_per_pixel(obj.position_W))
+    score = math.exp(-0.5 * (error / tolerance) ** 2)
     note = (f"final placement {1000 * error:.0f} mm from the sub-goal "
             f"pose")
     if level > 0.015:

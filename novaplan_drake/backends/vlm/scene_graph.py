@@ -195,14 +195,25 @@ def colour_masks(rgb: np.ndarray, colours=PALETTE, *, hsv=None,
     return masks
 
 
-def skin_mask(rgb: np.ndarray, *, hsv=None) -> np.ndarray:
-    """Pixels of the skin-coloured hand that video models draw."""
+def skin_mask(rgb: np.ndarray, *, hsv=None,
+              min_area_fraction: float = 2e-4) -> np.ndarray:
+    """Pixels of the skin-coloured hand that video models draw: the skin
+    colour range, in regions of at least `min_area_fraction` of the image
+    (and 6 pixels), so that stray edge pixels are not a hand."""
     hsv = _hsv(rgb) if hsv is None else hsv
     hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-    return ((hue >= SKIN_HUE[0]) & (hue <= SKIN_HUE[1])
+    mask = ((hue >= SKIN_HUE[0]) & (hue <= SKIN_HUE[1])
             & (saturation >= SKIN_SATURATION[0])
             & (saturation <= SKIN_SATURATION[1])
             & (value >= SKIN_MIN_VALUE))
+    if not mask.any():
+        return mask
+    min_area = max(6, int(min_area_fraction * mask.size))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(count, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+    return keep[labels]
 
 
 def components(mask: np.ndarray, min_area: int) -> list:
@@ -266,6 +277,8 @@ class BoxFit:
 # Silhouettes are drawn in a window supersampled to about this many pixels
 # (at most 4x), so that sub-pixel shifts change their centroid smoothly.
 _WINDOW_PIXELS = 40000
+# How much a silhouette pixel hidden by an occluder counts against a fit.
+HIDDEN_PENALTY = 0.25
 _MAX_SUPERSAMPLE = 4
 
 
@@ -401,10 +414,14 @@ def fit_box(mask: np.ndarray, occluders: dict, camera: CameraModel, size,
         return xy
 
     def iou_of(silhouette):
+        # IoU of the visible silhouette with the mask; the part hidden by
+        # occluders counts a quarter against it, or hiding behind any
+        # occluder would always pay.
         visible = cv2.bitwise_and(silhouette, free)
         union = cv2.countNonZero(cv2.bitwise_or(visible, crop.mask))
+        hidden = cv2.countNonZero(silhouette) - cv2.countNonZero(visible)
         return cv2.countNonZero(cv2.bitwise_and(visible, crop.mask)) / max(
-            float(union), 1.0)
+            float(union) + HIDDEN_PENALTY * hidden, 1.0)
 
     period = 90.0 if abs(size[0] - size[1]) < 1e-6 else 180.0
     best = None
@@ -950,8 +967,10 @@ def _prior_still(candidate, prior: SceneGraph | None, context, config):
     known = prior.get(f"{candidate.kind}_{candidate.colour}")
     if known is None or not np.all(np.isfinite(known.position_W)):
         return None
-    fit = _fit_block_at(candidate, context, prior.objects, known.bottom_z,
-                        config, known.xy)
+    # Anything else may hide it here: an object that moved onto it has no
+    # known pose yet. The fit still follows the mask if it moved.
+    fit = fit_box(candidate.mask, context.all_others(known.name),
+                  context.camera, known.size, known.bottom_z, known.xy)
     if fit is None or np.linalg.norm(fit.xy - known.xy) > 0.01:
         return None
     return fit, known

@@ -1,0 +1,869 @@
+"""The embedded VLM: a geometric reasoner that answers every contract.
+
+`EmbeddedVlm` implements `VisionLanguageModel` on the CPU with no weights.
+It reads what a real VLM would be shown, and nothing else: the RGB-D
+`Observation` (rgb, depth, intrinsics, X_WC) and the pixels of generated
+videos and target frames; never simulator state, labels or a video's
+hidden channels or metadata (shared/DESIGN.md section 5). Per call it
+
+1. perceives a scene graph (scene_graph.py) of each image: an Observation
+   with its own camera and depth; a bare RGB array through the camera of
+   the Observation it is shown with, or else of the last Observation this
+   model saw (a video keeps its conditioning frame's camera);
+2. parses the task instruction (instructions.py; an instruction outside the
+   grammar is a failed call naming the accepted forms);
+3. reasons about the task in the scene (task_state.py) or judges rollouts
+   from their frames (rollout_analysis.py) and transitions from perceived
+   poses;
+4. writes the reply as the contract's JSON object and sends it through
+   `contracts.validate_reply`, the same door a remote model's reply goes
+   through. An off-schema reply would be a VlmCallError, never a default.
+
+Deterministic: the same inputs give the same replies. `error_rate`
+emulates a fallible model: with that probability (drawn from a generator
+seeded by `seed`, the contract and the call's number) a reply is made wrong
+but stays on-schema (a proposal moves the wrong object, a verdict flips, a
+ranking is shuffled, another recovery mode is chosen, completion flips).
+`call_failure_rate` makes calls fail outright (VlmCallError), as a server
+that times out would.
+
+Verification compares the track object's pose in the post-execution image
+with its pose in the target image, both from the same silhouette estimator
+(so their biases cancel): success within `success_tolerance_m` (1 cm) at
+the same support height; `misalignment` up to `misalignment_max_m`;
+`slippage` when it rests lower than the target shows (dropped, slipped
+off); `no_change` when it did not move from the start image (or
+`wrong_object` when something else did); `other` otherwise. Recovery reads
+the same discrepancy: a small misalignment at the right height ->
+non-prehensile poke (one fingertip, contact pixel on the object's side
+opposite the correction); dropped, slipped or far off -> grasp recovery;
+no change -> retry; wrong object or what it cannot see -> replan.
+"""
+
+import dataclasses as dc
+import math
+from typing import Sequence
+
+import numpy as np
+
+from novaplan_drake.backends.vlm import contracts
+from novaplan_drake.backends.vlm.instructions import (
+    InstructionParseError,
+    SearchTask,
+    parse_instruction,
+)
+from novaplan_drake.backends.vlm.protocol import (
+    ACTION_PROPOSAL,
+    CONTRACT_NAMES,
+    FINISH_ACTION_TEXT,
+    FINISH_TRACK_OBJECT,
+    RECOVERY_POLICY,
+    ROLLOUT_CRITERIA,
+    ROLLOUT_RANKING,
+    ROLLOUT_SCORE,
+    TASK_COMPLETE,
+    TASK_STRUCTURE,
+    TRANSITION_VERIFICATION,
+    VIDEO_PROMPT_EXTENSION,
+    ActionProposals,
+    ImageLike,
+    RolloutCandidate,
+    RolloutProgress,
+    RolloutScore,
+    TaskCompletion,
+    TaskStructure,
+    VlmCallError,
+    VlmReplyError,
+    as_rgb,
+)
+from novaplan_drake.backends.vlm.rollout_analysis import (
+    RolloutJudgeConfig,
+    expected_goal,
+    judge_rollout,
+)
+from novaplan_drake.backends.vlm.scene_graph import (
+    CameraModel,
+    PerceptionConfig,
+    PerceptionError,
+    SceneGraph,
+    perceive,
+)
+from novaplan_drake.backends.vlm.task_state import (
+    DEFAULT_DRAWERS,
+    Step,
+    action_sentence,
+    display_name,
+    make_action,
+    task_state,
+)
+from novaplan_drake.types import (
+    HAND_FINGERS,
+    Action,
+    FailureMode,
+    Observation,
+    RecoveryChoice,
+    RecoveryMode,
+    Verdict,
+)
+
+BACKEND_NAME = "embedded"
+MODEL_NAME = "novaplan_drake-embedded-geometric-reasoner"
+
+
+@dc.dataclass
+class EmbeddedVlmConfig:
+    """Settings of the embedded VLM (scenario-configurable)."""
+
+    # Seeds the emulated errors.
+    seed: int = 0
+    # Chance that a reply is wrong but on-schema (0: never).
+    error_rate: float = 0.0
+    # Chance that a call fails with VlmCallError (0: never).
+    call_failure_rate: float = 0.0
+    # Verification: success within this of the target pose (m) ...
+    success_tolerance_m: float = 0.01
+    # ... misalignment up to this ...
+    misalignment_max_m: float = 0.04
+    # ... no change below this motion from the start image.
+    no_change_m: float = 0.008
+    # Other objects displaced by more than this are disturbed.
+    disturbed_m: float = 0.015
+    # Different support heights: more than this apart (m).
+    height_tolerance_m: float = 0.02
+    # Recovery: poke (non-prehensile) when the correction is at most this.
+    poke_max_m: float = 0.03
+    # The fingertip that pokes (one of types.HAND_FINGERS).
+    contact_finger: str = "index"
+    # The drawers of a search task, top first (no drawer models yet, so
+    # these are names the video model and the history use).
+    drawers: list = dc.field(default_factory=lambda: list(DEFAULT_DRAWERS))
+    # Rollout ranking: every criterion at or above this for success.
+    rollout_success_min: float = 0.5
+
+    def validate(self) -> None:
+        checks = [
+            (0.0 <= self.error_rate <= 1.0, f"error_rate must be in [0, 1], "
+                                            f"got {self.error_rate}"),
+            (0.0 <= self.call_failure_rate <= 1.0,
+             f"call_failure_rate must be in [0, 1], got "
+             f"{self.call_failure_rate}"),
+            (self.contact_finger in HAND_FINGERS,
+             f"contact_finger must be one of {HAND_FINGERS}, got "
+             f"{self.contact_finger!r}"),
+            (0 < self.success_tolerance_m < self.misalignment_max_m,
+             "need 0 < success_tolerance_m < misalignment_max_m"),
+            (self.poke_max_m > 0, "poke_max_m must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"EmbeddedVlmConfig.{message}")
+
+
+_CHINESE_COLOURS = {"red": "红色", "orange": "橙色", "yellow": "黄色",
+                    "green": "绿色", "blue": "蓝色", "purple": "紫色"}
+_CHINESE_NOUNS = {"block": "方块", "bin": "收纳盒", "drawer": "抽屉",
+                  "table": "桌子", "peg": "插销", "board": "底板",
+                  "object": "物体"}
+
+
+def _chinese_name(name: str) -> str:
+    parts = name.split("_")
+    noun = _CHINESE_NOUNS.get(parts[0], parts[0])
+    colours = "".join(_CHINESE_COLOURS.get(p, "") for p in parts[1:])
+    if parts[0] == "drawer" and len(parts) > 1:
+        return {"top": "上层", "bottom": "下层"}.get(parts[1], "") + noun
+    return colours + noun
+
+
+class EmbeddedVlm:
+    """The VisionLanguageModel protocol as a geometric reasoner (see the
+    module docstring)."""
+
+    def __init__(self, config: EmbeddedVlmConfig | None = None, *,
+                 perception: PerceptionConfig | None = None,
+                 judge: RolloutJudgeConfig | None = None):
+        self._config = dc.replace(config or EmbeddedVlmConfig())
+        self._config.validate()
+        self._perception = perception or PerceptionConfig()
+        self._judge = judge or RolloutJudgeConfig(
+            success_min=self._config.rollout_success_min)
+        self._camera: CameraModel | None = None
+        self._calls = dict.fromkeys(CONTRACT_NAMES, 0)
+        self._last_replies = {}
+
+    def __repr__(self) -> str:
+        return (f"EmbeddedVlm(seed={self._config.seed}, "
+                f"error_rate={self._config.error_rate})")
+
+    @property
+    def config(self) -> EmbeddedVlmConfig:
+        return dc.replace(self._config)
+
+    @property
+    def model_name(self) -> str:
+        return MODEL_NAME
+
+    def last_reply(self, contract_name: str) -> dict | None:
+        """The validated JSON object of this model's last reply for a
+        contract (None before the first)."""
+        return self._last_replies.get(contract_name)
+
+    def close(self) -> None:
+        pass
+
+    # ----------------------------------------------------------------------
+    # Perception.
+
+    def perceive(self, image: ImageLike, *,
+                 camera: CameraModel | None = None,
+                 prior: SceneGraph | None = None) -> SceneGraph:
+        """The scene graph of an Observation, or of an RGB array through
+        `camera` (default: the camera of the last Observation seen)."""
+        if isinstance(image, Observation):
+            self._camera = CameraModel.from_observation(image)
+            return perceive(image.rgb, self._camera, image.depth,
+                            prior=prior, config=self._perception)
+        rgb = as_rgb(image)
+        return perceive(rgb, camera or self._camera, None, prior=prior,
+                        config=self._perception)
+
+    def _scene(self, contract, image, *, camera=None, prior=None,
+               name="image") -> SceneGraph:
+        try:
+            scene = self.perceive(image, camera=camera, prior=prior)
+        except (PerceptionError, ValueError) as error:
+            raise VlmCallError(contract, f"cannot read the {name}: {error}",
+                               attempts=1) from None
+        if scene.camera is None:
+            raise VlmCallError(
+                contract, f"the {name} is a bare RGB array and no camera is "
+                          f"known: show an Observation first (its camera "
+                          f"is used for video frames)", attempts=1)
+        return scene
+
+    @staticmethod
+    def _camera_of(*images) -> CameraModel | None:
+        for image in images:
+            if isinstance(image, Observation):
+                return CameraModel.from_observation(image)
+        return None
+
+    def _task(self, contract, goal: str):
+        try:
+            return parse_instruction(goal)
+        except InstructionParseError as error:
+            raise VlmCallError(contract, str(error), attempts=1) from None
+
+    # ----------------------------------------------------------------------
+    # Replies.
+
+    def _rng(self, contract: str) -> np.random.Generator:
+        index = CONTRACT_NAMES.index(contract)
+        self._calls[contract] += 1
+        return np.random.default_rng([self._config.seed, index,
+                                      self._calls[contract]])
+
+    def _begin(self, contract: str):
+        """The call's generator, and whether it errs; fails the call when
+        the emulated server fails."""
+        rng = self._rng(contract)
+        if rng.random() < self._config.call_failure_rate:
+            raise VlmCallError(contract, "emulated failure of the embedded "
+                                         "model (call_failure_rate)",
+                               attempts=1)
+        return rng, bool(rng.random() < self._config.error_rate)
+
+    def _reply(self, contract: str, reply: dict, **params):
+        try:
+            value = contracts.validate_reply(contract, reply, **params)
+        except VlmReplyError as error:
+            raise VlmCallError(contract, "the embedded reasoner wrote an "
+                                         "off-schema reply", attempts=1,
+                               last_error=error) from None
+        self._last_replies[contract] = reply
+        return value
+
+    # ----------------------------------------------------------------------
+    # task_structure
+
+    def task_structure(self, goal: str, observation: ImageLike,
+                       history: Sequence[Action] = (), *,
+                       horizon_bounds: tuple[int, int] = (1, 8)
+                       ) -> TaskStructure:
+        rng, errs = self._begin(TASK_STRUCTURE)
+        task = self._task(TASK_STRUCTURE, goal)
+        scene = self._scene(TASK_STRUCTURE, observation, name="observation")
+        state = task_state(task, scene, history, self._config.drawers)
+        horizon = 0 if state.complete else max(1, state.remaining_steps)
+        allowed = state.plan_in_advance
+        if errs:
+            allowed = not allowed
+            horizon = 0 if horizon else 1
+        reasoning = (f"Task kind: {task.kind}. Scene: {scene.describe()}. "
+                     f"{state.dependency_analysis}")
+        reply = {
+            "visual_analysis": {
+                "relevant_objects_detected": list(state.relevant_objects),
+                "completed_subtasks": list(state.completed),
+                "pending_subtasks": list(state.pending)},
+            "subtasks": [{"index": i, "description": d, "target_object": t}
+                         for i, (d, t) in enumerate(state.subtasks)],
+            "ordering_dependencies": list(state.ordering_dependencies),
+            "is_coupled": bool(state.ordering_dependencies),
+            "plan_in_advance_allowed": allowed,
+            "horizon": horizon,
+            "coupling_reason": state.coupling_reason,
+            "reasoning": reasoning,
+        }
+        return self._reply(TASK_STRUCTURE, reply,
+                           horizon_min=horizon_bounds[0],
+                           horizon_max=horizon_bounds[1])
+
+    # ----------------------------------------------------------------------
+    # action_proposal
+
+    def action_proposal(self, goal: str, observation: ImageLike, *,
+                        num_proposals: int,
+                        history: Sequence[Action] = (),
+                        planned_actions: Sequence[Action] = (),
+                        horizon: int = 1,
+                        constraint_context: str = "") -> ActionProposals:
+        rng, errs = self._begin(ACTION_PROPOSAL)
+        if not (isinstance(num_proposals, int) and num_proposals >= 1):
+            raise ValueError(f"action_proposal: num_proposals must be an "
+                             f"int >= 1, got {num_proposals!r}")
+        task = self._task(ACTION_PROPOSAL, goal)
+        scene = self._scene(ACTION_PROPOSAL, observation,
+                            name="observation")
+        # Inside a beam the image is imagined after planned_actions; those
+        # count as done for exploration (drawers opened).
+        state = task_state(task, scene, tuple(history) + tuple(
+            planned_actions), self._config.drawers)
+        if state.complete:
+            entries = [{"action": FINISH_ACTION_TEXT,
+                        "track_object": FINISH_TRACK_OBJECT,
+                        "verb": "finish", "object": "", "target": "",
+                        "relation": "",
+                        "reasoning": "every subtask is done: "
+                                     + "; ".join(state.completed)}
+                       ] * num_proposals
+            valid = []
+        else:
+            if not state.steps:
+                missing = ", ".join(state.missing) or "nothing"
+                raise VlmCallError(
+                    ACTION_PROPOSAL, f"no valid next step in this scene "
+                                     f"(not in view: {missing}; "
+                                     f"{state.dependency_analysis})",
+                    attempts=1)
+            steps = list(state.steps)
+            if errs:
+                steps = [self._wrong_step(scene, state, rng)] + steps
+            actions = _distinct_actions(steps, num_proposals)
+            entries = [{"action": a.text, "track_object": a.track_object,
+                        "verb": a.verb, "object": a.object,
+                        "target": a.target, "relation": a.relation,
+                        "reasoning": reason}
+                       for a, reason in actions]
+            valid = list(dict.fromkeys(list(state.valid_objects)
+                                       + [a.track_object
+                                          for a, _ in actions]))
+        reply = {"phase": state.phase,
+                 "dependency_analysis": state.dependency_analysis,
+                 "valid_objects": valid, "proposals": entries}
+        return self._reply(ACTION_PROPOSAL, reply,
+                           num_proposals=num_proposals)
+
+    def _wrong_step(self, scene: SceneGraph, state, rng) -> Step:
+        """A plausible-looking but wrong step (emulated error)."""
+        blocks = scene.names("block")
+        right = {s.action.track_object for s in state.steps}
+        wrong = [b for b in blocks if b not in right] or blocks
+        obj = wrong[int(rng.integers(len(wrong)))]
+        targets = [n for n in scene.names() if n != obj]
+        if not targets:
+            return state.steps[0]
+        target = targets[int(rng.integers(len(targets)))]
+        relation = "in" if scene.get(target).kind == "bin" else "on"
+        return Step(make_action("pick_place", obj, target, relation),
+                    f"the {display_name(obj)} looks ready to move")
+
+    # ----------------------------------------------------------------------
+    # video_prompt_extension
+
+    def video_prompt_extension(self, action: Action,
+                               observation: ImageLike, *,
+                               video_backend: str = "") -> str:
+        self._begin(VIDEO_PROMPT_EXTENSION)
+        language = contracts.prompt_language(video_backend)
+        scene = self._scene(VIDEO_PROMPT_EXTENSION, observation,
+                            name="observation")
+        if language == "Chinese":
+            prompt = _chinese_prompt(scene, action)
+        else:
+            prompt = _english_prompt(scene, action)
+        return self._reply(VIDEO_PROMPT_EXTENSION, {"prompt": prompt},
+                           language=language)
+
+    # ----------------------------------------------------------------------
+    # rollout_ranking
+
+    def rollout_ranking(self, goal: str, action: Action,
+                        observation: ImageLike,
+                        candidates: Sequence[RolloutCandidate]
+                        ) -> tuple[RolloutScore, ...]:
+        rng, errs = self._begin(ROLLOUT_RANKING)
+        ids = [c.candidate_id for c in candidates]
+        if not ids or len(set(ids)) != len(ids):
+            raise ValueError(f"rollout_ranking: need at least one candidate "
+                             f"and distinct candidate ids, got {ids}")
+        scene = self._scene(ROLLOUT_RANKING, observation,
+                            name="observation")
+        entries = []
+        for candidate in candidates:
+            verdict = judge_rollout(candidate.video.frames, scene, action,
+                                    self._judge)
+            entries.append({"candidate_id": candidate.candidate_id,
+                            "success": verdict.success,
+                            "score": verdict.score,
+                            "criteria": {c: verdict.criteria[c]
+                                         for c in ROLLOUT_CRITERIA},
+                            "reason": verdict.reason})
+        if errs and len(entries) > 1:
+            order = rng.permutation(len(entries))
+            judged = [dict(entries[i]) for i in order]
+            entries = [dict(j, candidate_id=e["candidate_id"])
+                       for e, j in zip(entries, judged)]
+        return self._reply(ROLLOUT_RANKING, {"rankings": entries},
+                           candidate_ids=ids)
+
+    # ----------------------------------------------------------------------
+    # rollout_score (legacy)
+
+    def rollout_score(self, goal: str, actions: Sequence[Action],
+                      observation: ImageLike,
+                      final_image: ImageLike) -> RolloutProgress:
+        rng, errs = self._begin(ROLLOUT_SCORE)
+        task = self._task(ROLLOUT_SCORE, goal)
+        now = self._scene(ROLLOUT_SCORE, observation, name="observation")
+        final = self._scene(ROLLOUT_SCORE, final_image,
+                            camera=now.camera, prior=now,
+                            name="final image")
+        drawers = self._config.drawers
+        state_now = task_state(task, now, (), drawers)
+        state_final = task_state(task, final, tuple(actions), drawers)
+        steps = 0 if state_final.complete else max(
+            1, state_final.remaining_steps)
+        gained = state_now.remaining_steps - steps
+        confidence = float(np.clip(0.5 + 0.5 * gained / max(1, len(actions)),
+                                   0.0, 1.0))
+        if errs:
+            confidence = 1.0 - confidence
+        return self._reply(ROLLOUT_SCORE, {"confidence": round(confidence, 4),
+                                           "steps_to_goal": int(steps)})
+
+    # ----------------------------------------------------------------------
+    # transition_verification
+
+    def transition_verification(self, action: Action, start: ImageLike,
+                                current: ImageLike,
+                                target: ImageLike) -> Verdict:
+        rng, errs = self._begin(TRANSITION_VERIFICATION)
+        contract = TRANSITION_VERIFICATION
+        camera = self._camera_of(current, start, target)
+        s0 = self._scene(contract, start, camera=camera, name="start image")
+        s1 = self._scene(contract, current, camera=camera,
+                         name="post-execution image")
+        s2 = self._scene(contract, target, camera=camera, prior=s0,
+                         name="target image")
+        success, mode, reason = self._verify(action, s0, s1, s2)
+        if errs:
+            success = not success
+            mode = FailureMode.NONE if success else FailureMode.MISALIGNMENT
+            reason = "(emulated error) " + reason
+        return self._reply(contract, {"success": success, "reason": reason,
+                                      "failure_mode": mode.value})
+
+    def _verify(self, action, s0, s1, s2):
+        """(success, FailureMode, reason) from three scene graphs."""
+        c = self._config
+        track = action.track_object
+        name = display_name(track)
+        before, after, aim = s0.get(track), s1.get(track), s2.get(track)
+        if after is None:
+            return (False, FailureMode.SLIPPAGE,
+                    f"the {name} is not in view after the step (dropped or "
+                    f"hidden)")
+        if aim is None:
+            goal = expected_goal(action, s1)
+            if goal is None:
+                return (False, FailureMode.OTHER,
+                        f"the target image does not show the {name} and "
+                        f"the sub-goal fixes no place to compare with")
+            aim_xy, aim_bottom = goal
+            aim_note = "the sub-goal pose (not visible in the target image)"
+        else:
+            aim_xy, aim_bottom = aim.xy, aim.bottom_z
+            aim_note = "the target image"
+        disturbed = []
+        for other in s1.names():
+            if other == track or other not in s0:
+                continue
+            a, b = s0.get(other), s1.get(other)
+            if min(a.visible_fraction, b.visible_fraction) < 0.3:
+                continue
+            shift = float(np.linalg.norm(b.position_W - a.position_W))
+            if shift > c.disturbed_m:
+                disturbed.append((other, shift))
+        moved = None
+        if before is not None:
+            moved = float(np.linalg.norm(after.position_W
+                                         - before.position_W))
+            if moved < c.no_change_m and float(np.linalg.norm(
+                    before.xy - aim_xy)) > c.success_tolerance_m:
+                if disturbed:
+                    others = ", ".join(f"the {display_name(o)} by "
+                                       f"{100 * d:.1f} cm"
+                                       for o, d in disturbed)
+                    return (False, FailureMode.WRONG_OBJECT,
+                            f"the {name} did not move ({1000 * moved:.0f} "
+                            f"mm) but {others} did")
+                return (False, FailureMode.NO_CHANGE,
+                        f"the {name} did not move ({1000 * moved:.0f} mm "
+                        f"from the start image)")
+        error = float(np.linalg.norm(after.xy - aim_xy))
+        level = after.bottom_z - aim_bottom
+        where = (f"{1000 * error:.0f} mm from where {aim_note} shows it, "
+                 f"resting {after.relation or 'unsupported'} "
+                 f"{display_name(after.support)}")
+        if abs(level) > c.height_tolerance_m:
+            if level < 0:
+                return (False, FailureMode.SLIPPAGE,
+                        f"the {name} rests {100 * -level:.1f} cm lower than "
+                        f"in the target (it slipped or fell): {where}")
+            return (False, FailureMode.OTHER,
+                    f"the {name} rests {100 * level:.1f} cm higher than in "
+                    f"the target: {where}")
+        turned = None
+        if aim is not None and np.isfinite(after.yaw) and np.isfinite(
+                aim.yaw):
+            period = math.pi / 2
+            turned = abs(math.remainder(after.yaw - aim.yaw, period))
+        if error <= c.success_tolerance_m:
+            if turned is not None and turned > math.radians(20):
+                return (False, FailureMode.MISALIGNMENT,
+                        f"the {name} is in place but turned "
+                        f"{math.degrees(turned):.0f} degrees: {where}")
+            if disturbed:
+                others = ", ".join(f"the {display_name(o)} moved "
+                                   f"{100 * d:.1f} cm" for o, d in disturbed)
+                return (False, FailureMode.OTHER,
+                        f"the {name} is in place ({where}) but {others}")
+            return True, FailureMode.NONE, f"the {name} is {where}"
+        if error <= c.misalignment_max_m:
+            return (False, FailureMode.MISALIGNMENT,
+                    f"the {name} is near the goal but offset: {where}")
+        return (False, FailureMode.OTHER,
+                f"the {name} was put elsewhere: {where}")
+
+    # ----------------------------------------------------------------------
+    # recovery_policy
+
+    def recovery_policy(self, goal: str, action: Action,
+                        current: ImageLike, target: ImageLike,
+                        verdict: Verdict, *,
+                        previous_recovery_actions: Sequence[str] = (),
+                        history: Sequence[Action] = ()) -> RecoveryChoice:
+        rng, errs = self._begin(RECOVERY_POLICY)
+        contract = RECOVERY_POLICY
+        current_rgb = as_rgb(current, "current")
+        height, width = current_rgb.shape[:2]
+        camera = self._camera_of(current, target)
+        now = self._scene(contract, current, camera=camera,
+                          name="current image")
+        aim = self._scene(contract, target, camera=camera or now.camera,
+                          prior=now, name="target image")
+        previous = [" ".join(p.lower().split())
+                    for p in previous_recovery_actions]
+        plan = self._recovery_plan(action, verdict, now, aim, previous)
+        mode = plan["mode"]
+        if errs:
+            choices = [m for m in (RecoveryMode.RETRY, RecoveryMode.GRASP,
+                                   RecoveryMode.REPLAN) if m != mode]
+            mode = choices[int(rng.integers(len(choices)))]
+            plan = dict(plan, mode=mode,
+                        why="(emulated error) " + plan["why"])
+            if mode == RecoveryMode.GRASP:
+                plan["action"] = self._fresh_grasp_text(action, previous)
+            elif mode == RecoveryMode.RETRY:
+                plan["action"] = action.text
+            else:
+                plan["action"] = "Re-plan from the current scene."
+        annotation = {"enabled": False, "object_name": None,
+                      "contact_point_definition": None,
+                      "contact_point_2d": None}
+        prompt = {"enabled": False, "title": None, "text": None,
+                  "contact_finger": None}
+        if mode == RecoveryMode.NON_PREHENSILE:
+            u, v = plan["pixel"]
+            u = int(np.clip(round(u), 0, width - 1))
+            v = int(np.clip(round(v), 0, height - 1))
+            annotation = {"enabled": True,
+                          "object_name": display_name(action.track_object),
+                          "contact_point_definition":
+                              f"{plan['contact']} (PIXEL: [{u}, {v}])",
+                          "contact_point_2d": [u, v]}
+            prompt = {"enabled": True, "title": plan["title"],
+                      "text": plan["prompt"],
+                      "contact_finger": self._config.contact_finger}
+        reply = {"recovery_mode": mode.value,
+                 "recovery_action": plan["action"],
+                 "mode_justification": {
+                     "discrepancy_summary": plan["summary"],
+                     "why_this_mode": plan["why"]},
+                 "annotation": annotation, "prompt_P": prompt}
+        return self._reply(contract, reply, image_size=(width, height),
+                           previous_recovery_actions=tuple(
+                               previous_recovery_actions))
+
+    def _fresh_grasp_text(self, action: Action, previous) -> str:
+        for variant in range(8):
+            try:
+                text = action_sentence(action.verb, action.track_object,
+                                       action.target, action.relation,
+                                       variant)
+            except ValueError:
+                text = action.text
+            text = f"Grasp again: {text[0].lower()}{text[1:]}" \
+                if variant == 0 else text
+            if " ".join(text.lower().split()) not in previous:
+                return text
+        return f"Grasp the {display_name(action.track_object)} again " \
+               f"(attempt {len(previous) + 1}) and complete: {action.text}"
+
+    def _recovery_plan(self, action, verdict, now, aim, previous) -> dict:
+        c = self._config
+        track = action.track_object
+        name = display_name(track)
+        obj, goal = now.get(track), aim.get(track)
+        mode_hint = verdict.failure_mode
+        replan = {"mode": RecoveryMode.REPLAN,
+                  "action": "Re-plan from the current scene.",
+                  "summary": verdict.reason or "the step failed"}
+        if mode_hint == FailureMode.NO_CHANGE:
+            return {"mode": RecoveryMode.RETRY, "action": action.text,
+                    "summary": f"the {name} did not move",
+                    "why": "nothing changed, so the failure looks "
+                           "transient; the same step is tried again"}
+        if mode_hint == FailureMode.WRONG_OBJECT:
+            return dict(replan, why="another object moved; the plan no "
+                                    "longer fits the scene")
+        if obj is None:
+            return dict(replan, why=f"the {name} is not in view, so no "
+                                    f"local correction can be aimed")
+        if goal is not None:
+            aim_xy, aim_bottom = goal.xy, goal.bottom_z
+        else:
+            expected = expected_goal(action, now)
+            if expected is None:
+                return dict(replan, why=f"the target image does not show "
+                                        f"the {name} and the sub-goal fixes "
+                                        f"no place")
+            aim_xy, aim_bottom = expected
+        offset = aim_xy - obj.xy
+        error = float(np.linalg.norm(offset))
+        level = obj.bottom_z - aim_bottom
+        summary = (f"the {name} is {1000 * error:.0f} mm from its target "
+                   f"pose and {1000 * level:+.0f} mm in height "
+                   f"({verdict.failure_mode.value}: {verdict.reason})")
+        poked = any(w in p for p in previous for w in ("poke", "push",
+                                                       "nudge"))
+        if level < -c.height_tolerance_m or mode_hint == FailureMode.SLIPPAGE:
+            return {"mode": RecoveryMode.GRASP,
+                    "action": self._fresh_grasp_text(action, previous),
+                    "summary": summary,
+                    "why": f"the {name} dropped or slipped below its target; "
+                           f"only a new grasp can lift it back"}
+        if abs(level) <= c.height_tolerance_m and error <= c.poke_max_m \
+                and error > 0.25 * c.success_tolerance_m and not poked:
+            return self._poke_plan(action, obj, offset, error, now, summary)
+        if error <= 0.25 * c.success_tolerance_m and abs(level) <= \
+                c.height_tolerance_m:
+            return dict(replan, summary=summary,
+                        why=f"the {name} already looks in place; re-plan "
+                            f"from the scene as it is")
+        return {"mode": RecoveryMode.GRASP,
+                "action": self._fresh_grasp_text(action, previous),
+                "summary": summary,
+                "why": (f"the {name} is {100 * error:.1f} cm off, too far "
+                        f"for one poke" if not poked else
+                        "a poke was already tried") + "; grasp it again"}
+
+    def _poke_plan(self, action, obj, offset, error, scene, summary) -> dict:
+        """A one-finger poke: contact on the side opposite the correction."""
+        direction = offset / max(error, 1e-9)
+        c, s = math.cos(obj.yaw), math.sin(obj.yaw)
+        axes = np.array([[c, s], [-s, c]])
+        local = axes @ direction
+        half = obj.size[:2] / 2
+        reach = float(1.0 / max(abs(local[0]) / half[0],
+                                abs(local[1]) / half[1]))
+        centre = obj.position_W
+        face_point = np.array([centre[0] - reach * direction[0],
+                               centre[1] - reach * direction[1], centre[2]])
+        to_camera = scene.camera.position_W[:2] - centre[:2]
+        if float(-direction @ to_camera) > 0:
+            contact = face_point
+            where = "middle of the face"
+        else:
+            # The face is turned away from the camera: mark the top edge of
+            # that side, where the fingertip lands from above.
+            inset = max(reach - 0.006, 0.0)
+            contact = np.array([centre[0] - inset * direction[0],
+                                centre[1] - inset * direction[1],
+                                obj.top_z])
+            where = "top edge"
+        uv = scene.camera.project([contact])[0]
+        name = display_name(action.track_object)
+        target = display_name(action.target) if action.target else \
+            "its target"
+        finger = self._config.contact_finger
+        centimetres = 100 * error
+        text = (f"One hand enters; the {finger} fingertip touches the "
+                f"{name} at the marked point, on its side away from the "
+                f"{target}'s goal, and pushes it once, straight, about "
+                f"{centimetres:.1f} cm so that it lines up with the "
+                f"{target}; then the hand withdraws. No grasp; nothing else "
+                f"moves.")
+        return {"mode": RecoveryMode.NON_PREHENSILE,
+                "action": f"Poke the {name} {centimetres:.1f} cm into place "
+                          f"with the {finger} fingertip.",
+                "summary": summary,
+                "why": f"the {name} rests at the right height and is only "
+                       f"{centimetres:.1f} cm off: one straight poke fixes "
+                       f"it without a new grasp",
+                "pixel": (float(uv[0]), float(uv[1])),
+                "contact": f"the {where} of the {name} on the side opposite "
+                           f"the {centimetres:.1f} cm correction, so that a "
+                           f"push moves it toward its goal",
+                "title": f"poke the {name} into place",
+                "prompt": text}
+
+    # ----------------------------------------------------------------------
+    # task_complete
+
+    def task_complete(self, goal: str, observation: ImageLike,
+                      history: Sequence[Action] = ()) -> TaskCompletion:
+        rng, errs = self._begin(TASK_COMPLETE)
+        task = self._task(TASK_COMPLETE, goal)
+        scene = self._scene(TASK_COMPLETE, observation, name="observation")
+        state = task_state(task, scene, history, self._config.drawers)
+        complete = state.complete
+        if errs:
+            complete = not complete
+        if state.complete:
+            reason = "done: " + "; ".join(state.completed)
+        else:
+            reason = "pending: " + ("; ".join(state.pending) or
+                                    state.dependency_analysis)
+        if errs:
+            reason = "(emulated error) " + reason
+        return self._reply(TASK_COMPLETE, {"task_complete": complete,
+                                           "reason": reason})
+
+
+def _distinct_actions(steps, count: int) -> list:
+    """`count` proposals with distinct sentences: every step once, then
+    rewordings of the steps in order."""
+    chosen, seen = [], set()
+    variant = 0
+    while len(chosen) < count and variant < 64:
+        for step in steps:
+            action = step.variant(variant)
+            key = " ".join(action.text.lower().split())
+            if key in seen:
+                continue
+            seen.add(key)
+            reason = step.reason if variant == 0 else \
+                f"{step.reason} (another wording)"
+            chosen.append((action, reason))
+            if len(chosen) == count:
+                break
+        variant += 1
+    if len(chosen) < count:
+        raise VlmCallError(ACTION_PROPOSAL, f"cannot word {count} distinct "
+                                            f"proposals", attempts=1)
+    return chosen
+
+
+def _scene_sentences(scene: SceneGraph) -> list:
+    sentences = []
+    for name, relation, support in scene.relations():
+        obj = scene.get(name)
+        if obj.kind == "bin":
+            sentences.append(f"a {display_name(name)} stands on the table")
+        elif relation == "unknown":
+            sentences.append(f"a {display_name(name)}")
+        elif support == "table":
+            sentences.append(f"a {display_name(name)} lies on the table")
+        else:
+            word = "inside" if relation == "in" else "on top of"
+            sentences.append(f"a {display_name(name)} sits {word} the "
+                             f"{display_name(support)}")
+    return sentences
+
+
+def _english_prompt(scene: SceneGraph, action: Action) -> str:
+    objects = _scene_sentences(scene)
+    scene_text = ("A wooden table seen from a fixed camera; "
+                  + "; ".join(objects) + "." if objects else
+                  "A wooden table seen from a fixed camera.")
+    name = display_name(action.track_object)
+    target = display_name(action.target) if action.target else ""
+    relation = action.relation
+    if action.verb in ("open", "close"):
+        motion = (f"grasps the handle of the {name}, {action.verb}s it "
+                  f"smoothly")
+    elif action.verb in ("push", "poke"):
+        motion = (f"touches the {name} with one fingertip and pushes it "
+                  f"slowly across the table" + (f" toward the {target}"
+                                                if target else ""))
+    elif action.verb == "insert":
+        motion = (f"grasps the {name}, lifts it and inserts it fully into "
+                  f"the {target or 'hole'}")
+    else:
+        if relation == "in":
+            place = f"lowers it into the {target}"
+        elif relation == "on":
+            place = f"sets it down squarely on top of the {target}"
+        elif target:
+            place = f"sets it down on the table beside the {target}"
+        else:
+            place = "sets it down on the table"
+        motion = f"grasps the {name} with its fingertips, lifts it, {place}"
+    return (f"{scene_text} A single human hand enters from above, {motion}, "
+            f"lets go and withdraws out of view. Only the {name} moves, and "
+            f"only while the hand touches it; the camera does not move.")
+
+
+def _chinese_prompt(scene: SceneGraph, action: Action) -> str:
+    names = [_chinese_name(n) for n in scene.names()]
+    scene_text = ("固定相机拍摄的木桌上有" + "、".join(names) + "。"
+                  if names else "固定相机拍摄的木桌。")
+    name = _chinese_name(action.track_object)
+    target = _chinese_name(action.target) if action.target else ""
+    if action.verb in ("open", "close"):
+        motion = f"抓住{name}的把手，平稳地{'拉开' if action.verb == 'open' else '关上'}它"
+    elif action.verb in ("push", "poke"):
+        motion = f"用一根手指轻推{name}" + (f"，使它靠向{target}" if target
+                                          else "")
+    elif action.relation == "in":
+        motion = f"用指尖抓起{name}，把它放进{target}里"
+    elif action.relation == "on":
+        motion = f"用指尖抓起{name}，把它端正地放在{target}上面"
+    elif target:
+        motion = f"用指尖抓起{name}，把它放在{target}旁边的桌面上"
+    else:
+        motion = f"用指尖抓起{name}，把它放在桌面上"
+    return (f"{scene_text}一只人手从上方伸入画面，{motion}，然后松开手并移出"
+            f"画面。只有{name}在被手接触时移动，相机保持不动。")
