@@ -58,7 +58,7 @@ FR3Hardware: &FR3Hardware
       status_channel: PANDA_STATUS
       command_period: 0.001
       status_wait_timeout: 10.0
-      max_status_age: 0.05
+      max_status_age: 0.01
     gripper: &Gripper
       lcm_bus: default
       command_channel: ROBOTIQ_2F85_COMMAND
@@ -79,9 +79,10 @@ FR3Hardware: &FR3Hardware
   safety:
     enabled: true
     workspace:
-      # The table top (x in [-0.2, 1.2], y in [-0.5, 0.5]) within reach,
-      # from 5 mm above it.
-      lower: [-0.2, -0.5, 0.005]
+      # Over the table top (x in [-0.2, 1.2], y in [-0.5, 0.5]) within
+      # reach; the TCP (the pad centre) stays 22 mm up, so the fingertips,
+      # 21.3 mm beyond it, stay above the table.
+      lower: [-0.2, -0.5, 0.022]
       upper: [0.9, 0.5, 1.0]
 
 # The robot in position mode: FCI's joint impedance tracks the filtered

@@ -6,6 +6,8 @@
     novaplan bench tasks --task all --method novaplan,novaflow --out DIR
     novaplan bench report DIR [--json]
     novaplan station run --scenario-file F --scenario-name N
+    novaplan vlm ask --contract NAME --image PNG [--depth NPY] \
+        --instruction TEXT
 
 Every subcommand that produces a result prints it as one JSON object on the
 last line with --json, so scripts and benchmarks can read it.
@@ -122,6 +124,11 @@ def _backends_check(args) -> int:
     return 0 if all(row["answers"] for row in rows) else 1
 
 
+def _vlm_ask(args) -> int:
+    from novaplan_drake.backends.vlm.ask import main_ask
+    return main_ask(args.ask_arguments)
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="novaplan",
@@ -236,6 +243,19 @@ def make_parser() -> argparse.ArgumentParser:
                      help="write the diagram's Graphviz here")
     run.add_argument("--json", action="store_true")
     run.set_defaults(handler=_station_run)
+
+    vlm = commands.add_parser(
+        "vlm", help="try the vision-language model role by hand")
+    vlm_commands = vlm.add_subparsers(dest="vlm", required=True)
+    # `vlm ask` parses its own options (novaplan vlm ask --help), so that
+    # building this parser does not import the VLM package: no prefix
+    # characters here hands every argument after `ask` to it.
+    ask = vlm_commands.add_parser(
+        "ask", add_help=False, prefix_chars="\0",
+        help="ask one VLM contract (e.g. action_proposal) about images and "
+             "print the validated JSON reply of the configured model")
+    ask.add_argument("ask_arguments", nargs=argparse.REMAINDER)
+    ask.set_defaults(handler=_vlm_ask)
     return parser
 
 

@@ -23,11 +23,6 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from novaplan_drake.backends.config import (
-    make_depth_estimator,
-    make_grasp_proposer,
-    make_hand_estimator,
-    make_point_tracker,
-    make_segmenter,
     make_video_generator,
     make_vision_language_model,
 )
@@ -115,18 +110,15 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
         oracle_plan=task.oracle_plan() if method == "novaflow" else None))
 
     # The grounding of reference videos into motion.
+    arm_model = MakeArmControlModel(scenario, station)
     grounding = builder.AddNamedSystem("flow_grounding", FlowGrounding(
-        GroundingBackends(
-            depth=make_depth_estimator(backends),
-            segmenter=make_segmenter(backends),
-            point_tracker=make_point_tracker(backends),
-            hand=make_hand_estimator(backends),
-            grasp=make_grasp_proposer(backends)),
-        FlowGroundingConfig(hand_flow_enabled=config.hand_flow_enabled)))
+        GroundingBackends.from_config(backends),
+        FlowGroundingConfig(hand_flow_enabled=config.hand_flow_enabled,
+                            seed=seed),
+        arm_model=arm_model))
 
     # The motion source and the joint impedance controller.
-    motion = AddMotionSourceStack(builder, station, scenario,
-                                  MakeArmControlModel(scenario, station))
+    motion = AddMotionSourceStack(builder, station, scenario, arm_model)
     source = motion.motion_source
 
     # Wiring: ports only.

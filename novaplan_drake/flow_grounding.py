@@ -154,6 +154,11 @@ class FlowGroundingConfig:
     # flow is the same).
     compute_hand_flow: str = "when_needed"
     hand_flow_enabled: bool = True
+    # The hand flow's interaction interval: "tracks_then_masks" (the
+    # object's motion in the 2D tracks, NovaPlan's motion onset, interop
+    # 7.3; the mask change where there are no tracks) or "masks" (the
+    # object-mask change alone, interop 7.2).
+    hand_interval: str = "tracks_then_masks"
 
     # --- depth calibration (interop 3.2)
     # "ransac_affine" (NovaPlan) or "median_scale" (NovaFlow's baseline).
@@ -194,7 +199,7 @@ class FlowGroundingConfig:
 
     # --- re-anchoring on frame 0 (module notes, stage 3)
     reanchor: bool = True
-    reanchor_iterations: int = 3
+    reanchor_iterations: int = 2
     # A frame-0 point is seen in frame t when the frame-t depth at its
     # predicted pixel agrees with its predicted depth to this, m.
     reanchor_depth_tolerance_m: float = 0.005
@@ -207,6 +212,12 @@ class FlowGroundingConfig:
     reanchor_grid_stride_px: int = 0
     # Stop iterating when an update moves less than this (m + rad).
     reanchor_convergence: float = 1e-4
+    # A registration counts when this share of the frame-0 points expected
+    # in view are inliers; with reanchor_required a frame that cannot be
+    # registered is invalid (the object flow then is), else it keeps the
+    # flow's fit.
+    reanchor_min_support: float = 0.5
+    reanchor_required: bool = True
 
     # --- hand flow (interop 7.2)
     hand_epsilon: float = 0.9
@@ -214,6 +225,17 @@ class FlowGroundingConfig:
     hand_scale_min: float = 0.2
     hand_scale_max: float = 5.0
     hand_max_outside_fraction: float = 0.30
+    # The contact finger: "largest_scale" (NovaPlan's rule: of the
+    # fingertips near the object, the one whose scale is largest, i.e. the
+    # one in front, which the camera sees touching) or "nearest".
+    hand_selection_rule: str = "largest_scale"
+    # The keypoints are the fingers' centres, not their skin: the surface
+    # a fingertip is anchored to is moved this far towards the camera.
+    fingertip_radius_m: float = 0.009
+    # The hand estimator's keypoints jitter from frame to frame (more so
+    # where occluded): the hand flow's poses are smoothed over time by a
+    # Gaussian of this many frames (0: not at all).
+    hand_smoothing_sigma_frames: float = 1.5
 
     # --- grasp selection
     max_grasp_candidates: int = 20
@@ -290,6 +312,11 @@ class FlowGroundingConfig:
             raise ValueError(
                 f"FlowGroundingConfig.compute_hand_flow must be "
                 f"'when_needed' or 'always', got {self.compute_hand_flow!r}")
+        if self.hand_interval not in ("tracks_then_masks", "masks"):
+            raise ValueError(
+                f"FlowGroundingConfig.hand_interval must be "
+                f"'tracks_then_masks' or 'masks', got "
+                f"{self.hand_interval!r}")
         if self.depth_calibration not in ("ransac_affine", "median_scale"):
             raise ValueError(
                 f"FlowGroundingConfig.depth_calibration must be "
@@ -494,6 +521,28 @@ class _Stopwatch:
 def _json_float(value) -> float | None:
     value = float(value)
     return value if math.isfinite(value) else None
+
+
+def json_compatible(value):
+    """`value` with numpy scalars and arrays as Python numbers and lists,
+    and non-finite floats as None (GroundedMotion.quality is written as
+    JSON by the run recorder, and NaN is not JSON)."""
+    if isinstance(value, dict):
+        return {str(key): json_compatible(item)
+                for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_compatible(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return json_compatible(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _json_float(value)
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
 
 
 def _pose_summary(X: RigidTransform) -> dict:
@@ -722,21 +771,144 @@ def _robust_kabsch(p_source: np.ndarray, p_target: np.ndarray,
 class ReanchoredMotions:
     """The object's motion re-registered against frame 0, per frame.
 
-    `methods[t]` is "identity" (frame 0), "reanchored", "flow" (the
-    re-anchoring failed; the object-flow fit is kept) or "failed".
+    `methods[t]` is "identity" (frame 0), "reanchored" (the flow's fit,
+    re-registered), "recovered" (the flow had no fit; re-registered from
+    the previous frame), "unconfirmed" (the registration failed: with
+    reanchor_required the frame is invalid) or "failed" (neither).
+    `support[t]` is the share of the frame-0 points expected in view that
+    the registration confirmed.
     """
 
     motions: np.ndarray  # T x 4 x 4
     valid: np.ndarray  # T bool
     num_points: np.ndarray  # T int
+    support: np.ndarray  # T
     residuals_rms: np.ndarray  # T metres
     methods: tuple
 
     def quality(self) -> dict:
         return {"methods": list(self.methods),
                 "num_points": [int(x) for x in self.num_points],
+                "support": [_json_float(x) for x in self.support],
                 "residuals_rms_m": [_json_float(x)
                                     for x in self.residuals_rms]}
+
+
+class _FrameRegistration:
+    """Registers frames against frame 0 through warped views of frame 0.
+
+    See reanchor_object_motions. Holds frame 0 (its grey levels and the
+    object's depth) and the frame-0 points.
+    """
+
+    def __init__(self, gray_frames, object_depth, masks, intrinsics,
+                 p_C0_points, config):
+        self.gray_frames = gray_frames
+        self.object_depth = object_depth
+        self.masks = masks
+        self.intrinsics = intrinsics
+        self.points = p_C0_points
+        self.config = config
+        self.gray0 = gray_frames[0].astype(np.float32)
+        self.depth0 = _CroppedDepth(object_depth[0])
+        window = config.reanchor_window_px
+        self.margin = window + 8
+        self.lk = dict(
+            winSize=(window, window),
+            maxLevel=config.reanchor_pyramid_levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30,
+                      0.01),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+
+    def register(self, frame: int, X_estimate: np.ndarray):
+        """(X, inliers, support, rms) for frame t from a start, or None."""
+        config = self.config
+        intrinsics = self.intrinsics
+        tolerance = config.reanchor_depth_tolerance_m
+        box = _mask_box(self.masks[frame], self.margin)
+        if box is None:
+            return None
+        r0, r1, c0, c1 = box
+        depth_t = self.object_depth[frame, r0:r1, c0:c1]
+        rows, columns = np.nonzero(np.isfinite(depth_t))
+        if rows.size < config.min_visible_points:
+            return None
+        pixels_t = np.stack([columns + c0, rows + r0], axis=1).astype(
+            np.float64)
+        p_Ct = lift_pixels(pixels_t, depth_t[rows, columns], intrinsics)
+        image_t = _local_normalise(self.gray_frames[frame][r0:r1, c0:c1],
+                                   np.ones(depth_t.shape, bool))
+        cropped_t = _CroppedDepth(self.object_depth[frame])
+        answer = None
+        for _ in range(config.reanchor_iterations):
+            # The warped view: frame 0's grey level at each frame-t object
+            # pixel, where frame 0 saw the same surface point.
+            p_C0 = _transform_points(inverse_rigid(X_estimate), p_Ct)
+            pixels_0 = _project(p_C0, intrinsics)
+            z0 = self.depth0.sample(pixels_0)
+            with np.errstate(invalid="ignore"):
+                seen = np.abs(z0 - p_C0[:, 2]) < tolerance
+            if np.count_nonzero(seen) < config.min_visible_points:
+                break
+            map_u = np.full(depth_t.shape, -1.0, np.float32)
+            map_v = np.full(depth_t.shape, -1.0, np.float32)
+            map_u[rows[seen], columns[seen]] = pixels_0[seen, 0]
+            map_v[rows[seen], columns[seen]] = pixels_0[seen, 1]
+            warped = cv2.remap(self.gray0, map_u, map_v, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            warped_valid = np.zeros(depth_t.shape, bool)
+            warped_valid[rows[seen], columns[seen]] = True
+            image_warped = _local_normalise(warped, warped_valid)
+            # Where the frame-0 points should be in frame t, and which of
+            # them frame t shows (its depth there agrees).
+            p_Ct_predicted = _transform_points(X_estimate, self.points)
+            predicted = _project(p_Ct_predicted, intrinsics)
+            z_t = cropped_t.sample(predicted)
+            local = predicted - [c0, r0]
+            with np.errstate(invalid="ignore"):
+                usable = ((np.abs(z_t - p_Ct_predicted[:, 2]) < tolerance)
+                          & (local[:, 0] >= 0) & (local[:, 1] >= 0)
+                          & (local[:, 0] <= c1 - c0 - 1)
+                          & (local[:, 1] <= r1 - r0 - 1))
+            chosen = np.flatnonzero(usable)
+            if chosen.size:
+                rounded = np.round(local[chosen]).astype(np.int64)
+                chosen = chosen[warped_valid[rounded[:, 1], rounded[:, 0]]]
+            if chosen.size < config.min_visible_points:
+                break
+            start = local[chosen].astype(np.float32).reshape(-1, 1, 2)
+            found, ok, _ = cv2.calcOpticalFlowPyrLK(
+                image_warped, image_t, start, start.copy(), **self.lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+                image_t, image_warped, found, start.copy(), **self.lk)
+            found = found.reshape(-1, 2).astype(np.float64)
+            good = (ok.reshape(-1).astype(bool)
+                    & ok_back.reshape(-1).astype(bool)
+                    & (np.linalg.norm(back.reshape(-1, 2)
+                                      - start.reshape(-1, 2), axis=1)
+                       <= config.reanchor_forward_backward_px))
+            pixels_found = found[good] + [c0, r0]
+            p_Ct_found = lift_pixels(pixels_found,
+                                     cropped_t.sample(pixels_found),
+                                     intrinsics)
+            fit = _robust_kabsch(
+                self.points[chosen[good]], p_Ct_found, X_estimate,
+                config.reanchor_inlier_threshold_m,
+                config.min_visible_points)
+            if fit is None:
+                break
+            X_fit, inliers, rms = fit
+            support = inliers / float(chosen.size)
+            step = inverse_rigid(X_estimate) @ X_fit
+            X_estimate = X_fit
+            answer = (X_fit, inliers, support, rms)
+            if (float(rotation_angle(step[:3, :3]))
+                    + float(np.linalg.norm(step[:3, 3]))
+                    < config.reanchor_convergence):
+                break
+        if answer is None or answer[2] < config.reanchor_min_support:
+            return None
+        return answer
 
 
 def reanchor_object_motions(
@@ -749,130 +921,114 @@ def reanchor_object_motions(
     gray_frames: T grayscale images; object_depth: the object's smoothed
     metric depth (T x H x W, NaN off the object); p_C0_points: frame-0
     points on the object (M x 3, camera frame); motions/valid: the object
-    flow's fit. Frame t starts from frame t-1's re-anchored motion times
-    the flow's own step t-1 -> t, so the start is close (the step is
-    short), and then, `reanchor_iterations` times: frame 0's object pixels
-    are warped into frame t by the estimate (each frame-t object pixel is
-    lifted with its depth, moved back to frame 0 and looked up there, if
-    frame 0 saw that surface point), Lucas-Kanade finds each frame-0
-    point's residual offset between the warped view and frame t (both
-    locally normalised), the offsets are lifted with frame t's depth, and
-    the motion is re-fit to the frame-0 points (RANSAC + Kabsch). Frames
-    the flow could not fit are left as they are.
+    flow's fit.
+
+    Frame t starts from frame t-1's registered motion times the flow's own
+    step t-1 -> t (a short step, so the start is close), or, where the
+    flow has no fit, from frame t-1's motion continued at its velocity.
+    Then, `reanchor_iterations` times: frame 0's object pixels are warped
+    into frame t by the estimate (each frame-t object pixel is lifted with
+    its depth, moved back to frame 0 and looked up there, where frame 0
+    saw that surface point), Lucas-Kanade finds each frame-0 point's
+    residual offset between the warped view and frame t (both locally
+    normalised), the offsets are lifted with frame t's depth, and the
+    motion is re-fit to the frame-0 points (Kabsch on a shrinking inlier
+    set). The registration counts when at least `reanchor_min_support` of
+    the frame-0 points expected in view are inliers: a video whose object
+    jumps (an implausible flip) cannot be registered, while a hand that
+    covers part of the object only removes points from view.
     """
     num_frames = motions.shape[0]
-    height, width = object_depth.shape[1:]
+    valid = np.asarray(valid, dtype=bool)
     refined = motions.copy()
-    refined_valid = np.asarray(valid, dtype=bool).copy()
+    refined_valid = np.zeros(num_frames, dtype=bool)
+    refined_valid[0] = True
     num_points = np.zeros(num_frames, dtype=np.int64)
+    support = np.full(num_frames, np.nan)
+    support[0] = 1.0
     residuals = np.full(num_frames, np.nan)
     residuals[0] = 0.0
     methods = ["identity"]
-    window = config.reanchor_window_px
-    lk = dict(winSize=(window, window),
-              maxLevel=config.reanchor_pyramid_levels,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30,
-                        0.01),
-              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    tolerance = config.reanchor_depth_tolerance_m
-    gray0 = gray_frames[0].astype(np.float32)
-    depth0 = _CroppedDepth(object_depth[0])
-    margin = window + 8
+    registration = _FrameRegistration(gray_frames, object_depth, masks,
+                                      intrinsics, p_C0_points, config)
     for frame in range(1, num_frames):
-        if not valid[frame]:
+        previous_ok = refined_valid[frame - 1]
+        if valid[frame] and valid[frame - 1] and previous_ok:
+            start = (refined[frame - 1] @ inverse_rigid(motions[frame - 1])
+                     @ motions[frame])
+        elif previous_ok:
+            step = np.eye(4)
+            if frame >= 2 and refined_valid[frame - 2]:
+                step = refined[frame - 1] @ inverse_rigid(refined[frame - 2])
+            start = step @ refined[frame - 1]
+        elif valid[frame]:
+            start = motions[frame].copy()
+        else:
             methods.append("failed")
+            refined[frame] = refined[frame - 1]
             continue
-        if refined_valid[frame - 1] and valid[frame - 1]:
-            X_estimate = (refined[frame - 1] @ inverse_rigid(
-                motions[frame - 1]) @ motions[frame])
+        answer = registration.register(frame, start)
+        if answer is not None:
+            X, inliers, share, rms = answer
+            refined[frame] = X
+            refined_valid[frame] = True
+            num_points[frame] = inliers
+            support[frame] = share
+            residuals[frame] = rms
+            methods.append("reanchored" if valid[frame] else "recovered")
+        elif valid[frame] and not config.reanchor_required:
+            refined_valid[frame] = True
+            methods.append("flow")
         else:
-            X_estimate = motions[frame].copy()
-        box = _mask_box(masks[frame], margin)
-        method = "flow"
-        if box is not None:
-            r0, r1, c0, c1 = box
-            depth_t = object_depth[frame, r0:r1, c0:c1]
-            rows, columns = np.nonzero(np.isfinite(depth_t))
-            pixels_t = np.stack([columns + c0, rows + r0], axis=1).astype(
-                np.float64)
-            p_Ct = lift_pixels(pixels_t, depth_t[rows, columns], intrinsics)
-            image_t = _local_normalise(gray_frames[frame][r0:r1, c0:c1],
-                                       np.ones(depth_t.shape, bool))
-            cropped_t = _CroppedDepth(object_depth[frame])
-            for _ in range(config.reanchor_iterations):
-                # The warped view: frame 0's grey level at each frame-t
-                # object pixel, where frame 0 saw the same surface point.
-                p_C0 = _transform_points(inverse_rigid(X_estimate), p_Ct)
-                pixels_0 = _project(p_C0, intrinsics)
-                z0 = depth0.sample(pixels_0)
-                with np.errstate(invalid="ignore"):
-                    seen = np.abs(z0 - p_C0[:, 2]) < tolerance
-                map_u = np.full(depth_t.shape, -1.0, np.float32)
-                map_v = np.full(depth_t.shape, -1.0, np.float32)
-                map_u[rows[seen], columns[seen]] = pixels_0[seen, 0]
-                map_v[rows[seen], columns[seen]] = pixels_0[seen, 1]
-                warped = cv2.remap(gray0, map_u, map_v, cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT,
-                                   borderValue=0)
-                warped_valid = np.zeros(depth_t.shape, bool)
-                warped_valid[rows[seen], columns[seen]] = True
-                if np.count_nonzero(warped_valid) < config.min_visible_points:
-                    break
-                image_warped = _local_normalise(warped, warped_valid)
-                # Where the frame-0 points should be in frame t.
-                p_Ct_predicted = _transform_points(X_estimate, p_C0_points)
-                predicted = _project(p_Ct_predicted, intrinsics)
-                z_t = cropped_t.sample(predicted)
-                local = predicted - [c0, r0]
-                with np.errstate(invalid="ignore"):
-                    usable = ((np.abs(z_t - p_Ct_predicted[:, 2]) < tolerance)
-                              & (local[:, 0] >= 0) & (local[:, 1] >= 0)
-                              & (local[:, 0] <= c1 - c0 - 1)
-                              & (local[:, 1] <= r1 - r0 - 1))
-                chosen = np.flatnonzero(usable)
-                if chosen.size:
-                    rounded = np.round(local[chosen]).astype(np.int64)
-                    chosen = chosen[warped_valid[rounded[:, 1],
-                                                 rounded[:, 0]]]
-                if chosen.size < config.min_visible_points:
-                    break
-                start = local[chosen].astype(np.float32).reshape(-1, 1, 2)
-                found, ok, _ = cv2.calcOpticalFlowPyrLK(
-                    image_warped, image_t, start, start.copy(), **lk)
-                back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
-                    image_t, image_warped, found, start.copy(), **lk)
-                found = found.reshape(-1, 2).astype(np.float64)
-                good = (ok.reshape(-1).astype(bool)
-                        & ok_back.reshape(-1).astype(bool)
-                        & (np.linalg.norm(back.reshape(-1, 2) - start.reshape(
-                            -1, 2), axis=1)
-                           <= config.reanchor_forward_backward_px))
-                pixels_found = found[good] + [c0, r0]
-                p_Ct_found = lift_pixels(
-                    pixels_found, cropped_t.sample(pixels_found), intrinsics)
-                fit = _robust_kabsch(
-                    p_C0_points[chosen[good]], p_Ct_found, X_estimate,
-                    config.reanchor_inlier_threshold_m,
-                    config.min_visible_points)
-                if fit is None:
-                    break
-                X_fit, inliers, rms = fit
-                step = inverse_rigid(X_estimate) @ X_fit
-                X_estimate = X_fit
-                method = "reanchored"
-                num_points[frame] = inliers
-                residuals[frame] = rms
-                if (float(rotation_angle(step[:3, :3]))
-                        + float(np.linalg.norm(step[:3, 3]))
-                        < config.reanchor_convergence):
-                    break
-        if method == "reanchored":
-            refined[frame] = X_estimate
-        else:
-            refined[frame] = motions[frame]
-        methods.append(method)
-    return ReanchoredMotions(refined, refined_valid, num_points, residuals,
-                             tuple(methods))
+            refined[frame] = motions[frame] if valid[frame] else (
+                refined[frame - 1])
+            methods.append("unconfirmed" if valid[frame] else "failed")
+    return ReanchoredMotions(refined, refined_valid, num_points, support,
+                             residuals, tuple(methods))
+
+
+def motion_interval_from_tracks(tracks_px: np.ndarray,
+                                visibility: np.ndarray, *,
+                                baseline_steps: int = 3,
+                                mad_factor: float = 6.0,
+                                consecutive_steps: int = 3,
+                                min_threshold_px: float = 0.5):
+    """(onset, end) video frames of the object's motion from 2D tracks.
+
+    NovaPlan's motion onset (interop 7.3): per step, the 90th percentile
+    of the visible points' displacement; the threshold is the median of
+    the first `baseline_steps` steps plus mad_factor x 1.4826 x their
+    MAD (at least `min_threshold_px`: three quiet steps have a MAD of
+    almost nothing); the onset is the frame before the first run of
+    `consecutive_steps` steps above it (the last frame at rest), the end
+    the frame after the last such run. None when the object never moves.
+    """
+    tracks = np.asarray(tracks_px, dtype=np.float64)
+    visible = np.asarray(visibility, dtype=bool)
+    if tracks.shape[0] < baseline_steps + consecutive_steps + 1:
+        return None
+    steps = np.linalg.norm(tracks[1:] - tracks[:-1], axis=2)
+    both = visible[1:] & visible[:-1] & np.isfinite(steps)
+    per_step = np.full(steps.shape[0], np.nan)
+    for k in range(steps.shape[0]):
+        if np.any(both[k]):
+            per_step[k] = np.percentile(steps[k, both[k]], 90)
+    baseline = per_step[:baseline_steps]
+    baseline = baseline[np.isfinite(baseline)]
+    if baseline.size == 0:
+        return None
+    median = float(np.median(baseline))
+    mad = float(np.median(np.abs(baseline - median)))
+    threshold = max(median + mad_factor * 1.4826 * mad, min_threshold_px)
+    with np.errstate(invalid="ignore"):
+        above = per_step > threshold
+    runs = [k for k in range(above.size - consecutive_steps + 1)
+            if np.all(above[k:k + consecutive_steps])]
+    if not runs:
+        return None
+    onset = runs[0]
+    end = runs[-1] + consecutive_steps
+    return int(onset), int(min(end, tracks.shape[0] - 1))
 
 
 def _trim_static(motions: np.ndarray, valid_frames: np.ndarray,
@@ -1344,9 +1500,10 @@ def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
 def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
                        backends, observation, metric_depth, config, quality,
                        seconds=None):
-    """(ObjectMotionEstimate or None, frame-0 points, reason).
+    """(ObjectMotionEstimate or None, frame-0 points, 2D tracks, reason).
 
-    The 2D tracker's tracks lifted here, or a 3D tracker's tracks."""
+    The 2D tracker's tracks lifted here, or a 3D tracker's tracks (then
+    there are no 2D tracks: None)."""
     frame0 = video.frames[0]
     queries = select_query_points(
         frame0, masks[0], config.num_query_points,
@@ -1354,10 +1511,11 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
         quality_level=config.query_quality_level)
     quality["num_query_points"] = int(queries.shape[0])
     if queries.shape[0] < config.min_visible_points:
-        return None, None, (
+        return None, None, None, (
             f"only {queries.shape[0]} trackable points on the object's "
             f"eroded frame-0 mask; need at least {config.min_visible_points}")
     tracker = backends.tracker
+    tracks = None
     if isinstance(tracker, PointTracker):
         with _Stopwatch(seconds, "backend_tracker"):
             tracks = tracker.track_points(video, queries, 0)
@@ -1403,12 +1561,59 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
             pixels, _CroppedDepth(object_depth[0]).sample(pixels), intrinsics)
         extra = extra[np.all(np.isfinite(extra), axis=1)]
         p_C0 = np.vstack([p_C0, extra])
-    return estimate, p_C0, ""
+    return estimate, p_C0, tracks, ""
+
+
+def smooth_poses(X: np.ndarray, frames: np.ndarray,
+                 sigma_frames: float) -> np.ndarray:
+    """Poses (K x 4 x 4 at video frames) averaged over neighbouring frames.
+
+    A Gaussian of `sigma_frames` (within 3 sigma) over the poses' frames:
+    translations by a weighted local quadratic fit (a mean where fewer
+    than four poses are near), rotations by the weighted chordal mean
+    (the rotation nearest the weighted sum of matrices, by SVD). Near the
+    ends the window is one-sided; the ends themselves are kept, since they
+    are the anchors of the calibration.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    frames = np.asarray(frames, dtype=np.float64)
+    if sigma_frames <= 0 or X.shape[0] < 3:
+        return X
+    smoothed = X.copy()
+    reach = 3.0 * sigma_frames
+    for k in range(1, X.shape[0] - 1):
+        near = np.flatnonzero(np.abs(frames - frames[k]) <= reach)
+        weights = np.exp(-0.5 * ((frames[near] - frames[k])
+                                 / sigma_frames) ** 2)
+        weights /= weights.sum()
+        # A weighted local quadratic, not a mean: the hand moves fast
+        # (2-3 cm per frame) and along curves, which a mean would cut.
+        offsets = frames[near] - frames[k]
+        basis = np.stack([np.ones_like(offsets), offsets, offsets ** 2],
+                         axis=1)
+        if near.size >= 4:
+            weighted = basis * weights[:, None]
+            coefficients = np.linalg.lstsq(weighted.T @ basis,
+                                           weighted.T @ X[near, :3, 3],
+                                           rcond=None)[0]
+            smoothed[k, :3, 3] = coefficients[0]
+        else:
+            smoothed[k, :3, 3] = weights @ X[near, :3, 3]
+        U, _, Vt = np.linalg.svd(np.einsum("k,kij->ij", weights,
+                                           X[near, :3, :3]))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+        smoothed[k, :3, :3] = U @ D @ Vt
+    return smoothed
 
 
 def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
-                     backends, config, quality, seconds=None):
-    """(HandFlowResult or None, HandTrack or None, reason)."""
+                     backends, config, quality, seconds=None, tracks=None):
+    """(HandFlowResult or None, HandTrack or None, reason).
+
+    The interaction interval is the object's motion in the 2D tracks when
+    there are tracks and hand_interval is "tracks_then_masks" (the
+    frames where the hand holds the object and moves it), else the
+    object-mask change (epsilon rule, grounding/hand.py)."""
     if backends.hand is None or not config.hand_flow_enabled:
         return None, None, "no hand estimator (hand flow disabled)"
     with _Stopwatch(seconds, "backend_hand"):
@@ -1419,8 +1624,19 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
         raise GroundingError("the hand estimator returned no HandTrack for "
                              "every frame of the video")
     non_prehensile = reference.mode == GroundingMode.NON_PREHENSILE
+    interval = None
+    if tracks is not None and config.hand_interval == "tracks_then_masks":
+        interval = motion_interval_from_tracks(tracks.tracks_px,
+                                               tracks.visibility)
+    quality["hand_interval"] = (
+        {"source": "tracks", "onset": interval[0], "end": interval[1]}
+        if interval is not None else {"source": "masks"})
+    # The anchors put a fingertip keypoint on the object's surface; the
+    # keypoint is the finger's centre, a finger radius in front of it.
+    anchor_depth = object_depth - np.float32(config.fingertip_radius_m)
     result = hand_flow_poses(
-        track, masks, object_depth, intrinsics,
+        track, masks, anchor_depth, intrinsics, interval=interval,
+        selection_rule=config.hand_selection_rule,
         mode="non_prehensile" if non_prehensile else "grasp",
         contact_finger=reference.contact_finger if non_prehensile else None,
         contact_pixel=reference.contact_pixel if non_prehensile else None,
@@ -1428,6 +1644,12 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
         projection_radius_px=config.hand_projection_radius_px,
         scale_bounds=(config.hand_scale_min, config.hand_scale_max),
         max_outside_fraction=config.hand_max_outside_fraction)
+    if result.valid and config.hand_smoothing_sigma_frames > 0:
+        X_CH = smooth_poses(result.X_CH, result.frame_indices,
+                            config.hand_smoothing_sigma_frames)
+        result = dc.replace(
+            result, X_CH=X_CH,
+            motions=X_CH @ inverse_rigid(X_CH[0])[np.newaxis])
     quality["hand_flow"] = {
         "valid": result.valid, "reason": result.rejection_reason,
         "contact_finger": result.contact_finger,
@@ -1472,7 +1694,8 @@ def run_grounding(reference: ReferenceVideo, backends: GroundingBackends,
     result.seconds["backends"] = sum(
         value for key, value in result.seconds.items()
         if key.startswith("backend_"))
-    result.motion = motion
+    result.motion = dc.replace(motion,
+                               quality=json_compatible(motion.quality))
     return result
 
 
@@ -1561,31 +1784,36 @@ def _ground(reference, backends, config, arm_model, result, quality):
         raise GroundingRejection(
             "no valid depth on the object's frame-0 mask")
 
-    # Object flow, unless the step is a push (forced hand flow).
-    estimate = None
-    object_reason = "not computed (non-prehensile step: hand flow forced)"
+    # Object flow (for a push only its 2D tracks matter: they time the
+    # hand flow's interaction).
+    non_prehensile = reference.mode == GroundingMode.NON_PREHENSILE
     motions_C = None
-    if reference.mode != GroundingMode.NON_PREHENSILE:
-        estimate, p_C0, object_reason = _object_flow_stage(
-            video, reference.action.track_object, intrinsics, masks,
-            object_depth, backends, observation, metric_depth, config,
-            quality, seconds)
-        clock = _timed(seconds, "object_flow", clock)
-        if estimate is not None:
-            quality["object_flow"] = estimate.quality()
-            motions_C = estimate.motions
-            result.flow_motions_C = estimate.motions
-            if config.reanchor and p_C0.shape[0] >= config.min_visible_points:
-                grays = [to_grayscale(frame) for frame in video.frames]
-                reanchored = reanchor_object_motions(
-                    grays, object_depth, masks, intrinsics, p_C0,
-                    estimate.motions, estimate.valid, config)
-                motions_C = reanchored.motions
-                quality["reanchor"] = reanchored.quality()
-                # The switching rule judges the motion that would be
-                # executed, with the flow's validity per frame.
-                estimate = dc.replace(estimate, motions=motions_C)
+    estimate, p_C0, tracks, object_reason = _object_flow_stage(
+        video, reference.action.track_object, intrinsics, masks,
+        object_depth, backends, observation, metric_depth, config, quality,
+        seconds)
+    clock = _timed(seconds, "object_flow", clock)
+    if estimate is not None:
+        quality["object_flow"] = estimate.quality()
+        motions_C = estimate.motions
+        result.flow_motions_C = estimate.motions
+        if (config.reanchor and not non_prehensile
+                and p_C0.shape[0] >= config.min_visible_points):
+            grays = [to_grayscale(frame) for frame in video.frames]
+            reanchored = reanchor_object_motions(
+                grays, object_depth, masks, intrinsics, p_C0,
+                estimate.motions, estimate.valid, config)
+            motions_C = reanchored.motions
+            quality["reanchor"] = reanchored.quality()
+            # The switching rule judges the motion that would be
+            # executed, and its validity: a frame counts when it was
+            # registered against frame 0.
+            estimate = dc.replace(estimate, motions=motions_C,
+                                  valid=reanchored.valid)
             clock = _timed(seconds, "reanchor", clock)
+    if non_prehensile:
+        object_reason = "non-prehensile step: hand flow forced"
+        estimate = None
     result.object_estimate = estimate
     result.object_motions_C = motions_C
 
@@ -1603,7 +1831,7 @@ def _ground(reference, backends, config, arm_model, result, quality):
                       and reference.mode != GroundingMode.OBJECT_FLOW_ONLY):
         hand, result.hand_track, hand_reason = _hand_flow_stage(
             video, intrinsics, masks, object_depth, reference, backends,
-            config, quality, seconds)
+            config, quality, seconds, tracks)
         clock = _timed(seconds, "hand_flow", clock)
     result.hand_flow = hand
     hand_valid = hand is not None and hand.valid
@@ -1639,7 +1867,10 @@ def _ground(reference, backends, config, arm_model, result, quality):
             source = MotionSourceKind.OBJECT
             quality["switch"] = {**decision.to_dict(),
                                  "selected_flow": "object",
-                                 "reason": "object flow only (NovaFlow): "
+                                 "switch_to_hand": False,
+                                 "rule_would_switch": decision.switch_to_hand,
+                                 "reason": "object flow only (NovaFlow), "
+                                           "never switching; the rule: "
                                            + decision.reason}
         else:
             final = choose_motion_source_for_estimate(

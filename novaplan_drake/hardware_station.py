@@ -44,7 +44,9 @@ messages; that module says what the Robotiq-side bridge must do).
 A diagram holding a hardware station starts with InitializeWithMeasuredState
 rather than Simulator.Initialize, so that the systems above the station
 initialize from the measured state and not from the empty status that
-precedes the first message.
+precedes the first message. (Without it nothing unsafe happens, but nothing
+moves either: the command filter holds the measured position, and the
+trajectory source fails its first motion from the empty state.)
 """
 
 import logging
@@ -161,6 +163,9 @@ class PandaStatusMonitor(LeafSystem):
         self._state_index = self.DeclareDiscreteState(
             [0.0, -1.0, 0.0, 0.0])
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        # At initialization too, after the subscribers latch their messages
+        # (InitializeWithMeasuredState relies on it).
+        self.DeclareInitializationDiscreteUpdateEvent(self._update)
         self.DeclareForcedDiscreteUpdateEvent(self._update)
         self.DeclareVectorOutputPort("status_ok", 1, self._calc_ok)
 
@@ -180,7 +185,7 @@ class PandaStatusMonitor(LeafSystem):
             _logger.warning(
                 f"no new {self._channel} for {now - change_time:.3f} s "
                 f"(limit {self._max_age:.3f} s) at t={now:.3f} s: commands "
-                f"stop, so the driver's --expire_sec takes over")
+                f"stop and the driver is told to drop its last one")
         elif ok and not was_ok and received and change_time != now:
             _logger.warning(f"{self._channel} is fresh again at "
                             f"t={now:.3f} s")
@@ -205,10 +210,14 @@ class PandaCommandPublisher(LeafSystem):
 
     Input ports: `position` (position mode) or `torque` (torque mode), n
     each; `status_ok` (1). Every `period` s it publishes the command with
-    utime = the wall clock at that moment, unless `status_ok` is 0 or the
-    command is not finite (then nothing is sent and the driver's expiry
-    takes over). Publishing is a side effect of a publish event, so
-    nothing is published twice for one period.
+    utime = the wall clock at that moment. While `status_ok` is 0 (no
+    status yet, or a stale one) it sends no command; if it had been
+    commanding, it sends a stop instead: a command stamped utime = 0, which
+    the driver's --expire_sec check rejects at once, dropping its last
+    command (torque mode: gravity compensation and damping; position mode:
+    it holds the last position). Otherwise the driver would go on applying
+    the last torque, computed from a stale state, until it expires. A
+    command that is not finite is not sent either (logged as an error).
     """
 
     def __init__(self, *, lcm, channel: str, control_mode: str,
@@ -222,16 +231,20 @@ class PandaCommandPublisher(LeafSystem):
         self._channel = channel
         self._control_mode = control_mode
         self._num_joints = num_joints
+        # Whether a command went out since the status was last fresh (a
+        # side effect's bookkeeping, like the LCM traffic itself; it is not
+        # in the Context).
+        self._commanding = False
         self._command = self.DeclareVectorInputPort(control_mode, num_joints)
         self._status_ok = self.DeclareVectorInputPort("status_ok", 1)
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
         self.DeclareForcedPublishEvent(self._publish)
 
-    def make_message(self, context) -> lcmt_panda_command:
-        """The message for the current inputs, stamped now."""
+    def make_message(self, context, utime=None) -> lcmt_panda_command:
+        """The message for the current inputs, stamped now (or `utime`)."""
         values = [float(x) for x in self._command.Eval(context)]
         message = lcmt_panda_command()
-        message.utime = wall_clock_utime()
+        message.utime = wall_clock_utime() if utime is None else utime
         if self._control_mode == "position":
             message.control_mode_expected = (
                 lcmt_panda_status.CONTROL_MODE_POSITION)
@@ -244,16 +257,32 @@ class PandaCommandPublisher(LeafSystem):
             message.joint_torque = values
         return message
 
+    def _send(self, message):
+        self._lcm.Publish(channel=self._channel, buffer=message.encode())
+
+    def _stop(self, context):
+        if self._commanding:
+            # Well-formed (the driver checks the mode and sizes first), but
+            # expired; the values are never used.
+            message = self.make_message(context, utime=0)
+            if self._control_mode == "position":
+                message.joint_position = [0.0] * self._num_joints
+            else:
+                message.joint_torque = [0.0] * self._num_joints
+            self._send(message)
+
     def _publish(self, context):
         if self._status_ok.Eval(context)[0] < 0.5:
+            self._stop(context)
             return EventStatus.DidNothing()
         if not np.all(np.isfinite(self._command.Eval(context))):
             _logger.error(f"{self.get_name()}: not sending a non-finite "
                           f"{self._control_mode} command at "
-                          f"t={context.get_time():.3f} s")
+                          f"t={context.get_time():.3f} s; stopping")
+            self._stop(context)
             return EventStatus.DidNothing()
-        self._lcm.Publish(channel=self._channel,
-                          buffer=self.make_message(context).encode())
+        self._send(self.make_message(context))
+        self._commanding = True
         return EventStatus.Succeeded()
 
 
@@ -489,16 +518,19 @@ def MakeHardwareStation(scenario: Scenario, meshcat=None,
 
 
 def InitializeWithMeasuredState(simulator, station: Diagram, *,
-                                timeout: float = 1.0) -> None:
+                                timeout: float = 10.0,
+                                poll_interval: float = 0.01) -> None:
     """Simulator.Initialize for a diagram that may hold a hardware station.
 
     Initialization events all read the state from before initialization,
-    so the systems above a hardware station would start from the empty
-    status that precedes the first message. This advances the diagram
-    (commands are not sent meanwhile) until the station's `fr3.status_ok`
-    reads 1, then initializes again, now from the measured state. A
-    simulated station just initializes. Raises RuntimeError after
-    `timeout` s of diagram time without a status.
+    so on hardware the systems above the station (the trajectory source,
+    the filters) would start from the empty status that precedes the first
+    message. This initializes until the station's subscribers have latched
+    a status (its `fr3.status_ok` reads 1), polling every `poll_interval`
+    s of wall-clock time, then once more, so that everything starts from
+    the measured state. Diagram time does not advance and no command is
+    sent meanwhile. A simulated station just initializes. Raises
+    RuntimeError after `timeout` wall-clock seconds without a status.
     """
     simulator.Initialize()
     ok_ports = [station.get_output_port(i)
@@ -507,15 +539,17 @@ def InitializeWithMeasuredState(simulator, station: Diagram, *,
                     ".status_ok")]
     if not ok_ports:
         return
-    context = simulator.get_mutable_context()
-    station_context = station.GetMyContextFromRoot(context)
-    start = context.get_time()
-    step = 1e-3
+    station_context = station.GetMyContextFromRoot(
+        simulator.get_mutable_context())
+    deadline = time.monotonic() + timeout
+    # Each initialization latches the messages received (LCM is handled
+    # at the end of the previous one, or while a subscriber waits).
     while any(port.Eval(station_context)[0] < 0.5 for port in ok_ports):
-        if context.get_time() - start > timeout:
+        if time.monotonic() > deadline:
             names = [port.get_name() for port in ok_ports]
             raise RuntimeError(f"no robot status within {timeout} s ({names} "
                                f"stayed 0): is the driver running, on the "
                                f"scenario's LCM bus and channel?")
-        simulator.AdvanceTo(context.get_time() + step)
+        time.sleep(poll_interval)
+        simulator.Initialize()
     simulator.Initialize()

@@ -76,6 +76,9 @@ class PlannerConfig:
     method: str = "novaplan"
     # The period of the planner's update, s.
     period: float = 0.1
+    # The first update waits this long, so that the camera's first frame
+    # (captured at t = 0 in the same instant) is there to look at.
+    start_delay: float = 0.2
     # auto (from the task structure), greedy (h = 1) or strategic.
     planning_mode: str = "auto"
     # Strategic beam search: beams kept, actions proposed per beam, videos
@@ -347,8 +350,8 @@ class NovaPlanPlanner(LeafSystem):
         self.DeclareVectorOutputPort("step_command", 1, self._calc_command,
                                      prerequisites_of_calc=ticket)
         self.DeclareStateOutputPort("planner_state", self._state_index)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.period, 0.0,
-                                                    self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(
+            config.period, config.start_delay, self._update)
         self.DeclareForcedUnrestrictedUpdateEvent(self._update)
 
     # ----- outputs -----

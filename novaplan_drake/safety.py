@@ -388,11 +388,6 @@ class CommandSafetyFilter(_LatchingFilter):
         # periods].
         self._state_index = self.DeclareDiscreteState(
             np.concatenate([np.zeros(n), [np.nan, 0.0, 0.0]]))
-        zero = np.zeros(n)
-        self._decision = self.DeclareAbstractOutputPort(
-            "decision",
-            lambda: AbstractValue.Make(CommandDecision(zero, zero, zero)),
-            self._calc_decision)
         for name, field in (("q_desired", "q"), ("v_desired", "v"),
                             ("a_desired", "a")):
             self.DeclareVectorOutputPort(
@@ -407,6 +402,11 @@ class CommandSafetyFilter(_LatchingFilter):
         self.DeclareVectorOutputPort(
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
+        zero = np.zeros(n)
+        self._decision = self.DeclareAbstractOutputPort(
+            "decision",
+            lambda: AbstractValue.Make(CommandDecision(zero, zero, zero)),
+            self._calc_decision)
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
         self._declare_periodic_update(config.period)
 
@@ -509,8 +509,9 @@ class TorqueSafetyFilter(_LatchingFilter):
     `robot_ready` (1, optional; see CommandSafetyFilter). Output ports:
     `actuation` (n), `refusal_count` (1), `mode` (1), `decision`
     (abstract TorqueDecision). The output feeds through; a periodic update
-    at `config.period` latches the torque sent, counts and logs. Before the measurement is valid nothing is limited (nothing is
-    sent), so the first valid torque is not rate-limited from garbage.
+    at `config.period` latches the torque sent, counts and logs. Before
+    the measurement is valid nothing is limited (nothing is sent), so the
+    first valid torque is not rate-limited from garbage.
     """
 
     def __init__(self, model: ArmControlModel,
@@ -525,9 +526,6 @@ class TorqueSafetyFilter(_LatchingFilter):
         self._ready = self.DeclareVectorInputPort("robot_ready", 1)
         # State: [tau_safe (n), refused periods].
         self._state_index = self.DeclareDiscreteState(np.zeros(n + 1))
-        self._decision = self.DeclareAbstractOutputPort(
-            "decision", lambda: AbstractValue.Make(
-                TorqueDecision(np.zeros(n))), self._calc_decision)
         self.DeclareVectorOutputPort(
             "actuation", n, lambda context, output: output.SetFromVector(
                 self._decision.Eval(context).tau))
@@ -539,6 +537,9 @@ class TorqueSafetyFilter(_LatchingFilter):
         self.DeclareVectorOutputPort(
             "mode", 1, lambda context, output: output.SetAtIndex(
                 0, float(self._decision.Eval(context).mode)))
+        self._decision = self.DeclareAbstractOutputPort(
+            "decision", lambda: AbstractValue.Make(
+                TorqueDecision(np.zeros(n))), self._calc_decision)
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
         self._declare_periodic_update(config.period)
 

@@ -202,8 +202,9 @@ class FrankaLcmArm:
     # (0: do not wait; the loopback tests start both ends together).
     status_wait_timeout: float = 10.0
     # No command is sent while the newest status is older than this (s of
-    # diagram time): the driver's --expire_sec then takes over.
-    max_status_age: float = 0.05
+    # diagram time; FCI publishes every 1 ms): commands computed from a
+    # stale state are not safe to send.
+    max_status_age: float = 0.01
 
 
 @dc.dataclass

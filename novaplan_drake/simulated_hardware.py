@@ -70,6 +70,9 @@ from novaplan_drake.station import (
 
 _logger = logging.getLogger(__name__)
 
+# How long after its capture the simulated camera publishes a frame, s.
+CAMERA_TRANSFER_DELAY = 0.001
+
 # drake-franka-driver's damping when it has no valid torque command
 # (SetGainsForJointStiffnessErrorToTorque), N m s / rad.
 FRANKA_DRIVER_FALLBACK_DAMPING = np.array([37.5, 50.0, 37.5, 25.0, 5.0,
@@ -158,7 +161,10 @@ class FrankaDriverEmulator(LeafSystem):
         received, last_utime, receipt_time, expired = (
             context.get_discrete_state(self._state_index).get_value())
         message = self._message.Eval(context)
-        if message.utime != 0 and message.utime != last_utime:
+        # The default (empty) message before the first one has no arrays.
+        arrived = (message.num_joint_position + message.num_joint_velocity
+                   + message.num_joint_torque) > 0
+        if arrived and message.utime != last_utime:
             self._check_message(message)
             last_utime = message.utime
             age = abs(time.time() * 1e6 - message.utime) / 1e6
@@ -166,8 +172,9 @@ class FrankaDriverEmulator(LeafSystem):
                 # The driver compares the stamp with its system clock.
                 expired += 1
                 received = 0.0
-                _logger.warning(f"simulated driver: dropping a command "
-                                f"stamped {age:.3f} s from the wall clock")
+                _logger.warning(f"simulated driver: a command stamped "
+                                f"{age:.3f} s from the wall clock has "
+                                f"expired; dropping the last command")
             else:
                 received, receipt_time = 1.0, context.get_time()
         discrete_state.get_mutable_vector(self._state_index).SetFromVector(
@@ -306,12 +313,16 @@ def _add_camera(builder, scenario, station, name, lcm):
     depth = encoder.DeclareImageInputPort[PixelType.kDepth32F]("depth")
     builder.Connect(station.GetOutputPort(f"{name}.rgb_image"), color)
     builder.Connect(station.GetOutputPort(f"{name}.depth_image"), depth)
+    # A publish event at the capture time would still see the previous
+    # frame (publishing precedes the updates at the same time), so each
+    # frame goes out shortly after its capture, as a camera's transfer.
     publisher = builder.AddNamedSystem(
         f"{name}.image_publisher", LcmPublisherSystem.Make(
             channel=camera_channel(name, config.channel),
             lcm_type=lcmt_image_array, lcm=lcm,
             publish_period=1.0 / camera.fps,
-            publish_offset=camera.capture_offset, use_cpp_serializer=True))
+            publish_offset=camera.capture_offset + CAMERA_TRANSFER_DELAY,
+            use_cpp_serializer=True))
     builder.Connect(encoder.image_array_t_msg_output_port(),
                     publisher.get_input_port())
 
@@ -325,7 +336,8 @@ def MakeSimulatedHardware(scenario: Scenario, lcm=None, *,
     scenario's `lcm_buses` are applied. `expire_sec` and `stamp_tolerance`
     are the driver's --expire_sec, applied to the command's arrival in
     diagram time and to its wall-clock stamp respectively. The simulated
-    station is the subsystem "station" (its plant is the ground truth).
+    station is the subsystem "station" (its plant is the ground truth); its
+    output ports are exported under their own names.
     """
     check_hardware_scenario(scenario)
     interface = scenario.hardware_interface
@@ -362,6 +374,12 @@ def MakeSimulatedHardware(scenario: Scenario, lcm=None, *,
         _add_camera(builder, scenario, station, name, find_bus(
             interface.cameras[name].lcm_bus,
             f"hardware_interface.cameras.{name}"))
+    # The simulated robot's own outputs (its true state, images and ground
+    # truth), for tests and visualisers; nothing of the hardware station's
+    # side reads them.
+    for index in range(station.num_output_ports()):
+        port = station.get_output_port(index)
+        builder.ExportOutput(port, port.get_name())
     diagram = builder.Build()
     diagram.set_name("simulated_hardware")
     return diagram

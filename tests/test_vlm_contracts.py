@@ -570,10 +570,11 @@ class TestOtherContracts:
 
 
 class TestFactory:
-    def test_embedded_backend_is_not_implemented_yet(self):
-        """The embedded name is reserved with a clear error."""
-        with pytest.raises(NotImplementedError, match="embedded"):
-            make_vlm(VlmConfig(backend="embedded"))
+    def test_embedded_backend_is_made_and_unknown_names_fail(self):
+        """make_vlm builds the embedded reasoner; other names fail clearly."""
+        from novaplan_drake.backends.vlm import EmbeddedVlm
+        assert isinstance(make_vlm(VlmConfig(backend="embedded")),
+                          EmbeddedVlm)
         with pytest.raises(ValueError, match="gemini"):
             make_vlm(VlmConfig(backend="gemini"))
 

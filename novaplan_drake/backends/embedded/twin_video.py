@@ -360,7 +360,7 @@ def _grasp_frame(obj: SceneObject, generator, X_WCamera: RigidTransform):
 def _grasp_posture_and_pose(obj: SceneObject, R_WH: RotationMatrix,
                             half_along: float, generator):
     """The hand pose and finger posture that pinch the object."""
-    clearance = 0.012
+    clearance = 0.03
     half_height = obj.half_extents[2]
     # Object centre in the hand frame: below the palm, the far face just
     # inside the MCP row.

@@ -6,6 +6,12 @@ a user-text template, written for this project in the spirit of NovaPlan's
 conversion of a valid reply to the typed values of protocol.py and
 novaplan_drake.types.
 
+The prompts are versioned data files in `prompts/` (manifest.yaml names
+the version, the shared preamble and one YAML file per contract), loaded
+and checked at import by `load_prompts`: every contract present, every
+file of the manifest's version, every template field one its caller fills
+in. `PROMPT_CONTRACT_VERSION` is the manifest's version.
+
 `parse_reply(contract_name, text, **params)` is the single door through
 which model text becomes data: it takes the first balanced top-level JSON
 object out of the text (replies come wrapped in ```json fences or prose),
@@ -29,9 +35,11 @@ import json
 import re
 import string
 import types as _python_types
+from pathlib import Path
 from typing import Callable, Sequence
 
 import jsonschema
+import yaml
 
 from novaplan_drake.backends.vlm.protocol import (
     ACTION_PROPOSAL,
@@ -66,10 +74,8 @@ from novaplan_drake.types import (
     Verdict,
 )
 
-# Bumped whenever a prompt or a schema changes, and recorded with each run,
-# so that results name the contracts they were obtained with. (NovaPlan's
-# own version string is "corl2026-v1"; these contracts are not identical.)
-PROMPT_CONTRACT_VERSION = "novaplan_drake-vlm-v1"
+# The folder of the prompt data files (see `load_prompts`).
+PROMPTS_DIR = Path(__file__).resolve().parent / "prompts"
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -124,170 +130,119 @@ def _root(properties: dict) -> dict:
 
 
 # --------------------------------------------------------------------------
-# Prompts. The system text is shared; each contract adds its own rules.
-# Templates use string.Template ($name) so JSON braces need no escaping.
+# Prompts: versioned data files.
 
-_SYSTEM_PREAMBLE = (
-    "You are the vision-language reasoning module of a robot manipulation "
-    "planner. Sub-goals are imagined as videos of ONE human hand acting on "
-    "the scene (the robot later imitates the object's motion), so describe "
-    "actions for a single human hand, never a robot or two hands. Objects "
-    "move only while the hand touches them. Reply with a single JSON object "
-    "that follows the requested fields exactly; no prose outside it.")
+# The fields each contract's caller fills in (both backends); a template
+# may also use the PROMPT_CONSTANTS defined at the end of this module.
+PROMPT_FIELDS = {
+    TASK_STRUCTURE: ("goal", "history"),
+    ACTION_PROPOSAL: ("goal", "history", "planned_actions", "horizon",
+                      "num_proposals", "constraint_context"),
+    VIDEO_PROMPT_EXTENSION: ("action", "track_object", "language"),
+    ROLLOUT_RANKING: ("goal", "action", "track_object", "candidate_ids"),
+    ROLLOUT_SCORE: ("goal", "actions"),
+    TRANSITION_VERIFICATION: ("action", "track_object"),
+    RECOVERY_POLICY: ("goal", "action", "track_object", "history",
+                      "failure_mode", "failure_reason",
+                      "previous_recovery_actions", "width", "height"),
+    TASK_COMPLETE: ("goal", "history"),
+}
+_CONSTANT_FIELDS = ("verbs", "finish_text", "finish_object", "fingers",
+                    "success_min_score", "failure_max_score")
 
-_TASK_STRUCTURE_SYSTEM = (
-    "You analyse the structure of a manipulation task before planning.")
-_TASK_STRUCTURE_USER = string.Template("""\
-Task: $goal
-Actions executed so far:
-$history
-Image 1 is the current scene. Decompose the remaining task into subtasks
-and list ordering_dependencies: sentences of the form "A before B" where
-the order matters physically (stacking order, an object blocking access, a
-part that must sit under another). Sharing a container or the workspace is
-not a dependency.
-- is_coupled: true when the remaining subtasks must happen in an order.
-- plan_in_advance_allowed: false when the outcome depends on something not
-  yet visible (a hidden object, closed drawers, a search): then the robot
-  must act, look and react.
-- horizon: how many actions remain to plan ahead; 0 if the task is already
-  complete.
-Fields: visual_analysis {relevant_objects_detected, completed_subtasks,
-pending_subtasks}, subtasks [{index, description, target_object}],
-ordering_dependencies, is_coupled, plan_in_advance_allowed, horizon,
-coupling_reason, reasoning.""")
 
-_ACTION_PROPOSAL_SYSTEM = (
-    "You propose the next sub-goal of a manipulation task.")
-_ACTION_PROPOSAL_USER = string.Template("""\
-Task: $goal
-Actions executed so far:
-$history
-Actions already planned after image 1 (imagined, not executed):
-$planned_actions
-Steps left in the planning horizon: $horizon
-Constraints from the earlier analysis: $constraint_context
-From the state in image 1, propose exactly $num_proposals different
-candidate next actions. Each is one short imperative sentence a video model
-can depict (e.g. "Pick up the blue block and place it on the red block."),
-moves exactly one object, respects the ordering dependencies and leaves
-objects that are already in their final place alone unless they obstruct.
-For each give: action; track_object (the one object that moves, spelled as
-in valid_objects); verb (one of $verbs); object; target; relation (on, in,
-inside, beside, ...; empty if none); reasoning.
-List in valid_objects the objects of image 1 that may be moved now.
-If the task is already complete, make every proposal the action
-"$finish_text" with verb "finish" and track_object "$finish_object".
-Fields: phase, dependency_analysis, valid_objects, proposals.""")
+class PromptFileError(ValueError):
+    """A prompt data file that is missing, malformed or of another
+    version."""
 
-_VIDEO_PROMPT_EXTENSION_SYSTEM = (
-    "You write prompts for an image-to-video generation model.")
-_VIDEO_PROMPT_EXTENSION_USER = string.Template("""\
-Sub-goal: $action
-Object that moves: $track_object
-Image 1 is the first frame of the video. Write, in $language, a prompt
-that describes the scene of image 1 (objects by colour, shape and place)
-and one human hand performing exactly this sub-goal: the hand enters,
-grasps or touches the object, moves it, lets go and withdraws. The camera
-does not move, no other object moves, and the object moves only while the
-hand touches it. Do not mention robots, grippers or machines.
-Fields: prompt.""")
 
-_ROLLOUT_RANKING_SYSTEM = (
-    "You judge candidate videos imagined by a video model for one "
-    "sub-goal.")
-_ROLLOUT_RANKING_USER = string.Template("""\
-Task: $goal
-Sub-goal: $action
-Object that should move: $track_object
-Image 1 is the current scene. Each following image shows one candidate
-rollout as keyframes from left to right (the last keyframe is the final
-frame), and may be followed by that candidate's flow image (tracks of the
-moving points). Score each candidate from 0 to 1 on:
-- correct_object_moved: the object that should move moved, nothing else;
-- physically_plausible: objects move only while the hand touches them (no
-  telekinesis), nothing teleports, warps or passes through another object;
-- flow_matches_action: the motion follows the intended action;
-- final_frame_matches_subgoal: the final frame shows the sub-goal done.
-score is the overall score. success is true only when the rollout achieves
-the sub-goal plausibly; then score >= $success_min_score, otherwise score
-<= $failure_max_score.
-Give exactly one entry per candidate; candidate ids: $candidate_ids.
-Fields: rankings [{candidate_id, success, score, criteria
-{correct_object_moved, physically_plausible, flow_matches_action,
-final_frame_matches_subgoal}, reason}].""")
+@dc.dataclass(frozen=True)
+class PromptSet:
+    """The prompts of one version: a preamble and, per contract, a system
+    text and a user template."""
 
-_ROLLOUT_SCORE_SYSTEM = (
-    "You estimate how promising an imagined plan is.")
-_ROLLOUT_SCORE_USER = string.Template("""\
-Task: $goal
-Plan imagined from image 1:
-$actions
-Image 1 is the current real scene; image 2 is the final frame imagined
-after the plan. Give confidence (0 to 1) that the state of image 2 is on
-the way to completing the task, and steps_to_goal: how many actions are
-still needed after image 2 (0 if the task is complete there).
-Fields: confidence, steps_to_goal.""")
+    version: str
+    preamble: str
+    system_texts: _python_types.MappingProxyType  # contract -> str
+    user_templates: _python_types.MappingProxyType  # contract -> Template
+    directory: Path
 
-_TRANSITION_VERIFICATION_SYSTEM = (
-    "You verify whether one executed manipulation step succeeded.")
-_TRANSITION_VERIFICATION_USER = string.Template("""\
-Sub-goal: $action
-Object that should move: $track_object
-Image 1: the real scene before the step (start).
-Image 2: the real scene after the step (current).
-Image 3: the target, the last frame of the imagined reference video; it may
-show a hand and generation artifacts.
-Judge image 2: did the intended object move; does it satisfy the action's
-physical constraints (resting stably on or in its target, fully inserted,
-aligned); is the scene close enough to the target?
-failure_mode is "none" on success, otherwise one of: no_change (nothing
-moved), wrong_object (another object moved), slippage (the object slipped
-or fell), partial_insertion (started but not fully inserted), misalignment
-(near the goal but offset or tilted), other.
-Fields: success, reason, failure_mode.""")
 
-_RECOVERY_POLICY_SYSTEM = (
-    "You choose how to recover from a failed manipulation step.")
-_RECOVERY_POLICY_USER = string.Template("""\
-Task: $goal
-Failed sub-goal: $action
-Object that should have moved: $track_object
-Actions executed so far:
-$history
-Failure analysis: $failure_mode: $failure_reason
-Recovery actions already tried:
-$previous_recovery_actions
-Image 1: the current real scene, $width x $height pixels.
-Image 2: the target state the failed step aimed for.
-Choose recovery_mode:
-- retry: the failure looks transient; repeat the same sub-goal.
-- grasp: grasp the object again and bring it to the target (a video is
-  generated from image 1 towards image 2).
-- non_prehensile: the object is nearly at the target and one poke or push
-  with one fingertip would fix it (slight misalignment, partial insertion).
-- replan: the scene changed so the plan no longer fits.
-recovery_action: one imperative sentence, different from those tried.
-mode_justification: discrepancy_summary, why_this_mode.
-annotation and prompt_P: for non_prehensile only, otherwise enabled false
-and the other fields null.
-annotation: enabled, object_name, contact_point_definition (where on the
-object to touch and why), contact_point_2d [x, y]: integer pixel of the
-contact point in image 1 (0 <= x < $width, 0 <= y < $height).
-prompt_P: enabled, title, text (a video prompt: one hand performs exactly
-one poke or push with the chosen fingertip at the contact point, no grasp),
-contact_finger: one of $fingers; name no other finger in the text.
-Fields: recovery_mode, recovery_action, mode_justification, annotation,
-prompt_P.""")
+def _read_yaml(path: Path) -> dict:
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except FileNotFoundError:
+        raise PromptFileError(f"prompt file {path} is missing") from None
+    except yaml.YAMLError as error:
+        raise PromptFileError(f"prompt file {path} is not valid YAML: "
+                              f"{error}") from None
+    if not isinstance(data, dict):
+        raise PromptFileError(f"prompt file {path} must hold a mapping")
+    return data
 
-_TASK_COMPLETE_SYSTEM = (
-    "You decide whether a manipulation task is complete.")
-_TASK_COMPLETE_USER = string.Template("""\
-Task: $goal
-Actions executed so far:
-$history
-Image 1 is the current scene. Is every part of the task done?
-Fields: task_complete, reason.""")
+
+def _text_field(data: dict, key: str, path: Path) -> str:
+    value = data.get(key)
+    if not isinstance(value, str) or not value.strip():
+        raise PromptFileError(f"prompt file {path}: {key!r} must be a "
+                              f"non-empty string")
+    return value.strip()
+
+
+def load_prompts(directory=None) -> PromptSet:
+    """Loads and checks the prompt files of `directory` (default
+    PROMPTS_DIR): the manifest's version and preamble, and one file per
+    contract of that version whose template uses only known fields."""
+    directory = Path(directory) if directory is not None else PROMPTS_DIR
+    manifest_path = directory / "manifest.yaml"
+    manifest = _read_yaml(manifest_path)
+    version = _text_field(manifest, "version", manifest_path)
+    preamble = " ".join(_text_field(manifest, "preamble",
+                                    manifest_path).split())
+    files = manifest.get("contracts")
+    if not isinstance(files, dict) or set(files) != set(CONTRACT_NAMES):
+        found = sorted(files) if isinstance(files, dict) else files
+        raise PromptFileError(f"{manifest_path}: 'contracts' must map every "
+                              f"contract {list(CONTRACT_NAMES)} to a file, "
+                              f"got {found}")
+    systems, users = {}, {}
+    for name in CONTRACT_NAMES:
+        path = directory / str(files[name])
+        data = _read_yaml(path)
+        if data.get("contract") != name:
+            raise PromptFileError(f"prompt file {path} is for contract "
+                                  f"{data.get('contract')!r}, not {name!r}")
+        if data.get("version") != version:
+            raise PromptFileError(f"prompt file {path} has version "
+                                  f"{data.get('version')!r}; the manifest "
+                                  f"says {version!r}")
+        systems[name] = " ".join(_text_field(data, "system", path).split())
+        template = string.Template(_text_field(data, "user", path))
+        if not template.is_valid():
+            raise PromptFileError(f"prompt file {path}: the user template "
+                                  f"has an invalid $ placeholder (write $$ "
+                                  f"for a dollar sign)")
+        allowed = set(PROMPT_FIELDS[name]) | set(_CONSTANT_FIELDS)
+        unknown = sorted(set(template.get_identifiers()) - allowed)
+        if unknown:
+            raise PromptFileError(f"prompt file {path}: the user template "
+                                  f"uses unknown field(s) {unknown}; "
+                                  f"allowed: {sorted(allowed)}")
+        users[name] = template
+    return PromptSet(version=version, preamble=preamble,
+                     system_texts=_python_types.MappingProxyType(systems),
+                     user_templates=_python_types.MappingProxyType(users),
+                     directory=directory)
+
+
+PROMPTS = load_prompts()
+
+# Recorded with each run, so that results name the prompts and schemas they
+# were obtained with; bumped in prompts/manifest.yaml whenever a prompt or a
+# schema changes. (NovaPlan's own version string is "corl2026-v1"; these
+# contracts are not identical.)
+PROMPT_CONTRACT_VERSION = PROMPTS.version
 
 
 # --------------------------------------------------------------------------
@@ -311,16 +266,16 @@ class PromptContract:
     convert: Callable[[dict, dict], object]
 
     def system_prompt(self) -> str:
-        return f"{_SYSTEM_PREAMBLE}\n{self.system_text}"
+        return f"{PROMPTS.preamble}\n{self.system_text}"
 
 
 _CONTRACTS: dict = {}
 
 
-def _register(name, system_text, user_template, image_roles, parameters,
-              build_schema, convert):
+def _register(name, image_roles, parameters, build_schema, convert):
     _CONTRACTS[name] = PromptContract(
-        name=name, system_text=system_text, user_template=user_template,
+        name=name, system_text=PROMPTS.system_texts[name],
+        user_template=PROMPTS.user_templates[name],
         image_roles=tuple(image_roles),
         parameters=_python_types.MappingProxyType(dict(parameters)),
         build_schema=build_schema, convert=convert)
@@ -675,7 +630,7 @@ def _task_structure_convert(reply: dict, params: dict) -> TaskStructure:
         reasoning=reply["reasoning"])
 
 
-_register(TASK_STRUCTURE, _TASK_STRUCTURE_SYSTEM, _TASK_STRUCTURE_USER,
+_register(TASK_STRUCTURE,
           image_roles=("current scene",),
           parameters={"horizon_min": DEFAULT_HORIZON_MIN,
                       "horizon_max": DEFAULT_HORIZON_MAX},
@@ -761,7 +716,7 @@ def _action_proposal_convert(reply: dict, params: dict) -> ActionProposals:
         valid_objects=valid_objects)
 
 
-_register(ACTION_PROPOSAL, _ACTION_PROPOSAL_SYSTEM, _ACTION_PROPOSAL_USER,
+_register(ACTION_PROPOSAL,
           image_roles=("current (or imagined) scene",),
           parameters={"num_proposals": _REQUIRED},
           build_schema=_action_proposal_schema,
@@ -819,8 +774,7 @@ def _video_prompt_extension_convert(reply: dict, params: dict) -> str:
     return compose_video_prompt(reply["prompt"], params["language"])
 
 
-_register(VIDEO_PROMPT_EXTENSION, _VIDEO_PROMPT_EXTENSION_SYSTEM,
-          _VIDEO_PROMPT_EXTENSION_USER,
+_register(VIDEO_PROMPT_EXTENSION,
           image_roles=("first frame of the video",),
           parameters={"language": "English"},
           build_schema=_video_prompt_extension_schema,
@@ -882,7 +836,7 @@ def _rollout_ranking_convert(reply: dict, params: dict) -> tuple:
     return tuple(by_id[i] for i in _candidate_ids(params))
 
 
-_register(ROLLOUT_RANKING, _ROLLOUT_RANKING_SYSTEM, _ROLLOUT_RANKING_USER,
+_register(ROLLOUT_RANKING,
           image_roles=("current scene", "per candidate: keyframe strip",
                        "per candidate: flow image, if any"),
           parameters={"candidate_ids": _REQUIRED},
@@ -902,7 +856,7 @@ def _rollout_score_convert(reply: dict, params: dict) -> RolloutProgress:
                            steps_to_goal=int(reply["steps_to_goal"]))
 
 
-_register(ROLLOUT_SCORE, _ROLLOUT_SCORE_SYSTEM, _ROLLOUT_SCORE_USER,
+_register(ROLLOUT_SCORE,
           image_roles=("current scene", "imagined final frame"),
           parameters={}, build_schema=_rollout_score_schema,
           convert=_rollout_score_convert)
@@ -933,8 +887,7 @@ def _transition_verification_convert(reply: dict, params: dict) -> Verdict:
                    failure_mode=mode)
 
 
-_register(TRANSITION_VERIFICATION, _TRANSITION_VERIFICATION_SYSTEM,
-          _TRANSITION_VERIFICATION_USER,
+_register(TRANSITION_VERIFICATION,
           image_roles=("start", "current (post-execution)",
                        "target (reference video's last frame)"),
           parameters={}, build_schema=_transition_verification_schema,
@@ -1047,7 +1000,7 @@ def _recovery_policy_convert(reply: dict, params: dict) -> RecoveryChoice:
                           contact_finger=finger, reason=reason)
 
 
-_register(RECOVERY_POLICY, _RECOVERY_POLICY_SYSTEM, _RECOVERY_POLICY_USER,
+_register(RECOVERY_POLICY,
           image_roles=("current scene", "target of the failed step"),
           parameters={"image_size": None, "previous_recovery_actions": ()},
           build_schema=_recovery_policy_schema,
@@ -1066,7 +1019,7 @@ def _task_complete_convert(reply: dict, params: dict) -> TaskCompletion:
                           reason=reply["reason"])
 
 
-_register(TASK_COMPLETE, _TASK_COMPLETE_SYSTEM, _TASK_COMPLETE_USER,
+_register(TASK_COMPLETE,
           image_roles=("current scene",), parameters={},
           build_schema=_task_complete_schema,
           convert=_task_complete_convert)

@@ -19,10 +19,11 @@ hidden channels or metadata (shared/DESIGN.md section 5). Per call it
    `contracts.validate_reply`, the same door a remote model's reply goes
    through. An off-schema reply would be a VlmCallError, never a default.
 
-Deterministic: the same inputs give the same replies. `error_rate`
-emulates a fallible model: with that probability (drawn from a generator
-seeded by `seed`, the contract and the call's number) a reply is made wrong
-but stays on-schema (a proposal moves the wrong object, a verdict flips, a
+Deterministic: with the default error rates every reply is a function of
+its inputs alone. `error_rate` emulates a fallible model: with that
+probability (drawn from a generator seeded by `seed`, the contract and the
+number of calls of that contract so far, so a run is reproducible from its
+seed) a reply is made wrong but stays on-schema (a proposal moves the wrong object, a verdict flips, a
 ranking is shuffled, another recovery mode is chosen, completion flips).
 `call_failure_rate` makes calls fail outright (VlmCallError), as a server
 that times out would.
@@ -49,7 +50,6 @@ import numpy as np
 from novaplan_drake.backends.vlm import contracts
 from novaplan_drake.backends.vlm.instructions import (
     InstructionParseError,
-    SearchTask,
     parse_instruction,
 )
 from novaplan_drake.backends.vlm.protocol import (
@@ -136,7 +136,8 @@ class EmbeddedVlmConfig:
     contact_finger: str = "index"
     # The drawers of a search task, top first (no drawer models yet, so
     # these are names the video model and the history use).
-    drawers: list = dc.field(default_factory=lambda: list(DEFAULT_DRAWERS))
+    drawers: list[str] = dc.field(
+        default_factory=lambda: list(DEFAULT_DRAWERS))
     # Rollout ranking: every criterion at or above this for success.
     rollout_success_min: float = 0.5
 
@@ -730,8 +731,8 @@ class EmbeddedVlm:
         finger = self._config.contact_finger
         centimetres = 100 * error
         text = (f"One hand enters; the {finger} fingertip touches the "
-                f"{name} at the marked point, on its side away from the "
-                f"{target}'s goal, and pushes it once, straight, about "
+                f"{name} at the marked point, on the side away from where "
+                f"it must go, and pushes it once, straight, about "
                 f"{centimetres:.1f} cm so that it lines up with the "
                 f"{target}; then the hand withdraws. No grasp; nothing else "
                 f"moves.")
@@ -796,19 +797,24 @@ def _distinct_actions(steps, count: int) -> list:
     return chosen
 
 
+def _a(noun_phrase: str) -> str:
+    return ("an " if noun_phrase[:1] in "aeiou" else "a ") + noun_phrase
+
+
 def _scene_sentences(scene: SceneGraph) -> list:
     sentences = []
     for name, relation, support in scene.relations():
         obj = scene.get(name)
         if obj.kind == "bin":
-            sentences.append(f"a {display_name(name)} stands on the table")
+            sentences.append(f"{_a(display_name(name))} stands on the "
+                             f"table")
         elif relation == "unknown":
-            sentences.append(f"a {display_name(name)}")
+            sentences.append(_a(display_name(name)))
         elif support == "table":
-            sentences.append(f"a {display_name(name)} lies on the table")
+            sentences.append(f"{_a(display_name(name))} lies on the table")
         else:
             word = "inside" if relation == "in" else "on top of"
-            sentences.append(f"a {display_name(name)} sits {word} the "
+            sentences.append(f"{_a(display_name(name))} sits {word} the "
                              f"{display_name(support)}")
     return sentences
 

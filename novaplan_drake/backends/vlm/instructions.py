@@ -161,8 +161,9 @@ def normalise(instruction: str) -> str:
     text = re.sub(r"[.!]+$", "", text)
     text = text.replace("-", " ").replace("\u2019", "'")
     text = re.sub(r"\s*([,:;])\s*", r"\1 ", text)
-    words = text.split()
-    return " ".join(_WORD_SYNONYMS.get(w, w) for w in words).strip()
+    text = re.sub(r"[a-z]+", lambda m: _WORD_SYNONYMS.get(m.group(0),
+                                                          m.group(0)), text)
+    return " ".join(text.split())
 
 
 def _colour(word: str, instruction: str) -> str:
@@ -338,10 +339,14 @@ def _object_name(phrase: str, instruction: str) -> str:
     if len(colours) > 1 or not (colours or nouns):
         raise InstructionParseError(
             instruction, f"cannot name one object in {phrase!r}")
-    noun = "_".join(nouns) if nouns else "object"
-    noun = {"u": "u", "u shaped block": "u", "u_shaped_block": "u",
-            "u_block": "u"}.get(noun, noun)
-    return f"{noun}_{colours[0]}" if colours else noun
+    joined = " ".join(nouns)
+    if joined in ("u", "u shaped block", "u shaped piece", "u block"):
+        nouns = ["u"]
+    # The last word is the noun; colours and other words qualify it:
+    # "blue block" -> block_blue, "big red peg" -> peg_big_red.
+    noun = nouns[-1] if nouns else "object"
+    qualifiers = nouns[:-1] + colours
+    return "_".join([noun] + qualifiers)
 
 
 def _parse_search(text: str, instruction: str):

@@ -23,8 +23,16 @@ Per contract call it:
 The API key is read only from the environment variable named by
 `api_key_env`, on every request; it is never stored in the config, logged,
 or put in an exception message (server error text is scrubbed of it too).
-One log line per call records the contract, latency, attempts and token
-usage, never the key or the images.
+The base URL is the scenario's `base_url` unless the environment variable
+named by `base_url_env` is set. One log line per call records the
+contract, model, latency, attempts and token usage, never the key or the
+images.
+
+Each contract may use its own model and reasoning effort (`models`,
+`reasoning_efforts`, keyed by contract name; `model` and
+`reasoning_effort` otherwise), as NovaPlan runs separate models for the
+horizon (task_structure), verification (transition_verification) and
+recovery (recovery_policy) calls.
 """
 
 import base64
@@ -42,6 +50,7 @@ import httpx
 import numpy as np
 
 from novaplan_drake.backends.vlm.contracts import (
+    extract_json_object,
     format_actions,
     json_instructions,
     parse_reply,
@@ -53,6 +62,7 @@ from novaplan_drake.backends.vlm.contracts import (
 )
 from novaplan_drake.backends.vlm.protocol import (
     ACTION_PROPOSAL,
+    CONTRACT_NAMES,
     RECOVERY_POLICY,
     ROLLOUT_RANKING,
     ROLLOUT_SCORE,
@@ -94,8 +104,18 @@ class OpenAiVlmConfig:
     # The API root; the client posts to {base_url}/chat/completions.
     base_url: str = "https://api.openai.com/v1"
 
+    # The environment variable that, when set and not empty, replaces
+    # base_url (e.g. a local server for one run); "" to ignore the
+    # environment.
+    base_url_env: str = "NOVAPLAN_VLM_BASE_URL"
+
     # NovaPlan's default model (NOVAPLAN_VLM_MODEL / OPENAI_MODEL there).
     model: str = "gpt-5.6"
+
+    # Per-contract models, by contract name (protocol.CONTRACT_NAMES), e.g.
+    # {task_structure: ..., transition_verification: ...,
+    # recovery_policy: ...}; a contract not named uses `model`.
+    models: dict[str, str] = dc.field(default_factory=dict)
 
     # The environment variable that holds the API key; "" for a local
     # server that needs no key (no Authorization header is sent then).
@@ -122,7 +142,9 @@ class OpenAiVlmConfig:
     # servers only know "max_tokens".
     max_tokens_field: str = "max_completion_tokens"
     # NovaPlan sets a reasoning effort per contract; None sends none.
+    # `reasoning_efforts` overrides it per contract name.
     reasoning_effort: Optional[str] = None
+    reasoning_efforts: dict[str, str] = dc.field(default_factory=dict)
 
     # Images: the OpenAI "detail" hint and the longer side, in pixels, to
     # which images are downscaled before sending (0: never downscale).
@@ -165,9 +187,35 @@ class OpenAiVlmConfig:
             (self.rollout_keyframes >= 1, f"rollout_keyframes must be >= 1,"
                                           f" got {self.rollout_keyframes}"),
         ]
+        for field_name in ("models", "reasoning_efforts"):
+            mapping = getattr(self, field_name)
+            unknown = sorted(set(mapping) - set(CONTRACT_NAMES))
+            checks.append((not unknown,
+                           f"{field_name} names unknown contract(s) "
+                           f"{unknown}; expected some of "
+                           f"{list(CONTRACT_NAMES)}"))
+        checks.append((all(isinstance(m, str) and m.strip()
+                           for m in self.models.values()),
+                       "models must map contracts to non-empty names"))
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"OpenAiVlmConfig.{message}")
+
+    def model_for(self, contract_name: str) -> str:
+        """The model that answers a contract."""
+        return self.models.get(contract_name, self.model)
+
+    def reasoning_effort_for(self, contract_name: str) -> Optional[str]:
+        return self.reasoning_efforts.get(contract_name,
+                                          self.reasoning_effort)
+
+    def resolved_base_url(self) -> str:
+        """base_url, or the environment's when base_url_env is set."""
+        if self.base_url_env:
+            from_environment = os.environ.get(self.base_url_env, "").strip()
+            if from_environment:
+                return from_environment
+        return self.base_url
 
 
 def downscaled_size(width: int, height: int, max_side: int = 0
@@ -247,7 +295,10 @@ class OpenAiCompatibleVlm:
                 f"{self._config.api_key_env!r} that should hold the API key "
                 f"is not set (set api_key_env to '' for a server that needs "
                 f"no key)")
-        self._url = self._config.base_url.rstrip("/") + "/chat/completions"
+        self._base_url = self._config.resolved_base_url()
+        self._url = self._base_url.rstrip("/") + "/chat/completions"
+        # The validated JSON object of the last reply, per contract.
+        self._last_replies = {}
         self._http = httpx.Client(
             timeout=httpx.Timeout(self._config.timeout_s),
             trust_env=self._config.trust_env, transport=transport)
@@ -258,12 +309,27 @@ class OpenAiCompatibleVlm:
 
     def __repr__(self) -> str:
         # The config holds no secret; the key is never an attribute.
-        return (f"OpenAiCompatibleVlm(base_url={self._config.base_url!r}, "
-                f"model={self._config.model!r})")
+        return (f"OpenAiCompatibleVlm(base_url={self._base_url!r}, "
+                f"model={self._config.model!r}, "
+                f"models={dict(self._config.models)!r})")
 
     @property
     def config(self) -> OpenAiVlmConfig:
         return copy.deepcopy(self._config)
+
+    @property
+    def base_url(self) -> str:
+        return self._base_url
+
+    def model_for(self, contract_name: str) -> str:
+        """The model this client asks for a contract."""
+        return self._config.model_for(contract_name)
+
+    def last_reply(self, contract_name: str) -> dict | None:
+        """The validated JSON object of the last reply for a contract
+        (None before the first valid one)."""
+        reply = self._last_replies.get(contract_name)
+        return copy.deepcopy(reply) if reply is not None else None
 
     def close(self) -> None:
         self._http.close()
@@ -448,7 +514,10 @@ class OpenAiCompatibleVlm:
                         contract_name, "$",
                         "the reply was cut off at the token limit "
                         "(finish_reason 'length'); answer more briefly")
-                return parse_reply(contract_name, text, **params)
+                value = parse_reply(contract_name, text, **params)
+                self._last_replies[contract_name] = extract_json_object(
+                    text, contract_name)
+                return value
             except VlmReplyError as error:
                 last_error = error
                 repair_turns = [
@@ -463,7 +532,7 @@ class OpenAiCompatibleVlm:
         if not use_response_format:
             system = system + "\n" + json_instructions(schema)
         body = {
-            "model": self._config.model,
+            "model": self._config.model_for(contract_name),
             "messages": [{"role": "system", "content": system},
                          {"role": "user", "content": content}]
             + repair_turns,
@@ -475,8 +544,9 @@ class OpenAiCompatibleVlm:
                 "strict": self._config.json_schema_strict}}
         if self._config.temperature is not None:
             body["temperature"] = self._config.temperature
-        if self._config.reasoning_effort is not None:
-            body["reasoning_effort"] = self._config.reasoning_effort
+        effort = self._config.reasoning_effort_for(contract_name)
+        if effort is not None:
+            body["reasoning_effort"] = effort
         return body
 
     # ----------------------------------------------------------------------
@@ -627,7 +697,7 @@ class OpenAiCompatibleVlm:
             level,
             "vlm %s: %s, model %s, %.2f s, %d attempt(s), %d request(s), "
             "tokens prompt=%s completion=%s total=%s%s",
-            contract_name, outcome, self._config.model,
+            contract_name, outcome, self._config.model_for(contract_name),
             time.monotonic() - started, stats.attempts, stats.http_requests,
             stats.prompt_tokens, stats.completion_tokens, stats.total_tokens,
             f": {self._redact(reason)}" if reason else "")

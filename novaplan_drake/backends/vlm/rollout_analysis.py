@@ -17,7 +17,9 @@ scene graph perceived there (with depth):
   `contact_px` of the object's pixels in the frame before it starts to
   move (where it still stands), and in every later frame where it moves;
   the score is 0 without contact at the onset, else the fraction of moving
-  frames with contact, halved if the object shakes after it came to rest.
+  frames with contact, halved if the object shakes after it came to rest
+  or dips below its straight path while carried, and cut to a fifth if it
+  vanishes while it moves with no hand over where it just was.
 - flow_matches_action: the direction and length of the object's image
   displacement against those from its start to the projected sub-goal pose
   (cosine times a length ratio), halved when a carried object dips below
@@ -26,7 +28,7 @@ scene graph perceived there (with depth):
   hypotheses, the conditioning frame's scene graph as prior); the score is
   exp(-e^2 / (2 tolerance^2)) for the placement error e against the
   sub-goal pose (relative to the target as seen in the same frame; the
-  tolerance is 12 mm or 3 pixels, whichever is larger), times 0.2 if the
+  tolerance is 10 mm or 2.5 pixels, whichever is larger), times 0.2 if the
   object rests at another height.
 
 success needs every criterion at or above `success_min` (flow at half of
@@ -42,7 +44,6 @@ import numpy as np
 
 from novaplan_drake.backends.vlm.scene_graph import (
     BIN_FLOOR,
-    CameraModel,
     SceneGraph,
     box_corners_W,
     colour_masks,
@@ -65,8 +66,8 @@ class RolloutJudgeConfig:
     contact_block_fraction: float = 0.35
     # Placement error scale of final_frame_matches_subgoal: the larger of
     # this (m) and this many pixels at the object.
-    placement_tolerance: float = 0.012
-    placement_tolerance_px: float = 3.0
+    placement_tolerance: float = 0.010
+    placement_tolerance_px: float = 2.5
     # Every criterion at or above this for success (flow: half of it).
     success_min: float = 0.5
 
@@ -246,6 +247,22 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
     plausible = 0.0
     if contacts and contacts[0]:
         plausible = float(np.mean(contacts))
+    # An object that vanishes while it moves, with no hand over where it
+    # just was, went through its support (or the video lost it).
+    vanished = False
+    if onset is not None:
+        area0 = max(int(masks[0][track].sum()), 1)
+        for k in range(onset, T):
+            current = masks[k][track]
+            before = masks[k - 1][track]
+            if current.sum() < 0.1 * area0 and before.any():
+                covered = float((hands[k] & before).sum()) / float(
+                    before.sum())
+                if covered < 0.5:
+                    vanished = True
+                    break
+    if vanished:
+        plausible *= 0.2
     rest = [c for c in centroids[-max(2, T // 5):] if c is not None]
     shaking = len(rest) >= 2 and float(np.std(np.array(rest), axis=0).max()) \
         > 0.12 * block_px
@@ -253,6 +270,7 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
         plausible *= 0.5
 
     # flow_matches_action and final_frame_matches_subgoal
+    notes_dip = False
     goal = expected_goal(action, scene)
     start_c, final_c = centroids[0], centroids[-1]
     flow = 0.0
@@ -286,6 +304,8 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
                     dips = [float((c - start_c) @ normal) for c in path]
                     if min(dips) < -0.5 * block_px:
                         flow *= 0.5
+                        plausible *= 0.5
+                        notes_dip = True
         final_score, final_note = _final_placement(
             frames[-1], scene, action, goal, config)
     elif onset is not None and goal is None:
@@ -316,6 +336,11 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
                                  else ""))
     if shaking:
         notes.append("the object shakes after it is put down")
+    if vanished:
+        notes.append(f"the {track} vanishes while it moves (through its "
+                     f"support?)")
+    if notes_dip:
+        notes.append(f"the {track} dips below its path while carried")
     if final_note:
         notes.append(final_note)
     reason = "; ".join(notes) if notes else "clean rollout"

@@ -23,9 +23,12 @@ Perception, per image:
    hypothesised bottom height h (its support plane) is projected through
    the camera, and (x, y, yaw) is solved so that the projected silhouette,
    minus the pixels other objects and the hand cover, has the centroid of
-   the observed mask (Gauss-Newton on the centroid, yaw by IoU). The same
-   estimator runs on depth images and on bare frames, so poses from a real
-   frame and a video frame are comparable to a few millimetres. With
+   the observed mask (Gauss-Newton on the centroid, yaw by IoU; a hidden
+   silhouette pixel counts a quarter against a fit). Occluders are what is
+   in front: blocks nearer the camera, the camera-facing walls of a bin
+   the object is in (the whole bin when it stands in front), the hand. The
+   same estimator runs on depth images and on bare frames, so poses from a
+   real frame and a video frame are comparable to a few millimetres. With
    depth, h comes from the top of the lifted points, snapped to a
    supporting surface below (table, a block's top, a bin floor) when within
    1.5 cm. Without depth, each support hypothesis (table, bin floor, the
@@ -627,6 +630,7 @@ class _Candidate:
     colour: str
     mask: np.ndarray
     points: np.ndarray | None = None  # world points, with depth
+    top: float = math.nan  # top of the points (m), with depth
 
 
 def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
@@ -926,7 +930,7 @@ def _fit_block_at(candidate, context, known, bottom, config, xy0=None):
 
 def _fit_block_depth(candidate, context, objects, config):
     name = f"block_{candidate.colour}"
-    top = getattr(candidate, "top", math.nan)
+    top = candidate.top
     if math.isnan(top):
         return _fit_blocks_2d([candidate], context, objects, None,
                               config).get(name)
@@ -1078,7 +1082,8 @@ def _bin_front_region(bin_object, camera, shape) -> np.ndarray:
             normal = sign * axes[axis_index]
             if float(normal @ to_camera) <= 0:
                 continue
-            centre = bin_object.xy + normal * (outer[axis_index] - BIN_WALL) / 2
+            centre = bin_object.xy + normal * (
+                outer[axis_index] - BIN_WALL) / 2
             size = [BIN_WALL, outer[1 - axis_index], outer[2]] \
                 if axis_index == 0 else [outer[0], BIN_WALL, outer[2]]
             corners = box_corners_W(centre, bin_object.yaw, TABLE_Z, size)

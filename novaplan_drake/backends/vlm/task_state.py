@@ -298,8 +298,9 @@ def _stack_state(task: StackTask, scene: SceneGraph, history):
                          if o not in [b for b, _ in blockers]]
             obstructions = len(blockers)
             for blocker, why in blockers:
-                reference = order[0] if built > 0 else next_name
-                step = _clear_step(scene, blocker, reference, why)
+                # Beside the base of the stack it rests on.
+                step = _clear_step(scene, blocker,
+                                   scene.get(blocker).support, why)
                 if step is not None:
                     steps.append(step)
                     break  # Topmost first; one at a time.
@@ -390,8 +391,9 @@ def _sort_state(task: SortTask, scene: SceneGraph, history):
                           f"the {display_name(block)} is not yet in the "
                           f"bin of its colour"))
     unmatched = [n for n in scene.names("block") if n not in blocks]
-    analysis = (f"Bins in view: {', '.join(display_name(b) for b in bins.values()) or 'none'}. "
-                f"Sorted: {', '.join(display_name(b) for b in done) or 'none'}."
+    bins_text = ", ".join(display_name(b) for b in bins.values()) or "none"
+    done_text = ", ".join(display_name(b) for b in done) or "none"
+    analysis = (f"Bins in view: {bins_text}. Sorted: {done_text}."
                 f" Blocks in their bin stay there; the order of the others "
                 f"does not matter.")
     if unmatched:
@@ -440,11 +442,24 @@ def _search_state(task: SearchTask, scene: SceneGraph, history, drawers):
             place_target = "table"
         relation = task.place_relation or "on"
         if place_target == "table":
-            side = free_side(scene, target, target) or "in_front_of"
-            steps.append(Step(make_action("pick_place", target, target,
-                                          side),
-                              f"the {display_name(target)} is found; take "
-                              f"it out onto the table"))
+            # Beside the drawer it came from, else beside the nearest thing
+            # in view with free table next to it.
+            obj = scene.get(target)
+            references = ([last] if last in scene else []) + sorted(
+                (n for n in scene.names() if n != target),
+                key=lambda n: float(np.linalg.norm(scene.get(n).xy
+                                                   - obj.xy)))
+            placed_step = None
+            for reference in references:
+                side = free_side(scene, target, reference)
+                if side is not None:
+                    placed_step = make_action("pick_place", target,
+                                              reference, side)
+                    break
+            steps.append(Step(placed_step or make_action(
+                "pick_place", target, "table", "on"),
+                f"the {display_name(target)} is found; take it out onto "
+                f"the table"))
         elif place_target:
             steps.append(Step(make_action("pick_place", target,
                                           place_target, relation),
@@ -461,8 +476,9 @@ def _search_state(task: SearchTask, scene: SceneGraph, history, drawers):
     completed = tuple(d for d, _ in subtasks[:(2 if complete else
                                                 1 if visible else 0)])
     pending = tuple(d for d, _ in subtasks[len(completed):])
+    opened_text = ", ".join(display_name(d) for d in opened) or "none"
     analysis = (f"Searching for the {display_name(target)}. Drawers opened "
-                f"so far: {', '.join(display_name(d) for d in opened) or 'none'}; "
+                f"so far: {opened_text}; "
                 f"the target is {'in view' if visible else 'not in view'}.")
     return TaskState(
         complete=complete, subtasks=tuple(subtasks), completed=completed,

@@ -1,0 +1,444 @@
+"""Tests of the embedded VLM on rendered scenes with known answers.
+
+Scenes are the PickPlace station with blocks and bins placed by
+default_free_body_pose, rendered by the station's camera
+(`imagine.station_observation`). The reasoner sees only the Observation
+and the pixels of video frames; the ground truth of each scene is the
+poses written here. Rollouts come from the twin video model at a small
+size; its `metadata["artifacts"]` is read only here, to know which
+rollout is which.
+"""
+
+import ast
+import dataclasses as dc
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from novaplan_drake.backends.embedded.twin_video import (
+    PlantSnapshotSource,
+    TwinVideoConfig,
+    TwinVideoGenerator,
+)
+from novaplan_drake.backends.vlm import (
+    EmbeddedVlm,
+    EmbeddedVlmConfig,
+    RolloutCandidate,
+    VisionLanguageModel,
+    VlmCallError,
+    reply_schema,
+    validate_reply,
+)
+from novaplan_drake.backends.vlm.scene_graph import CameraModel
+from novaplan_drake.imagine import station_observation
+from novaplan_drake.scenario import load_scenario
+from novaplan_drake.station import station_plant
+from novaplan_drake.types import (
+    Action,
+    FailureMode,
+    RecoveryMode,
+    Verdict,
+)
+
+S = 0.0508  # the blocks' edge (m)
+STACK = "Stack the red, green, blue and yellow blocks in that order from " \
+        "the bottom"
+
+
+def _model(name, xyz, yaw_deg=0.0):
+    pose = (f"{{translation: {[float(v) for v in xyz]}, rotation: !Rpy "
+            f"{{deg: [0, 0, {yaw_deg}]}}}}")
+    return (f"- add_model: {{name: {name}, file: package://novaplan_models/"
+            f"scene/{name}.sdf, default_free_body_pose: {{{name}: {pose}}}}}"
+            f"\n")
+
+
+def scenario_with(objects):
+    """PickPlace with exactly these objects: (name, xyz[, yaw_deg])."""
+    text = ("directives:\n- add_directives: {file: package://"
+            "novaplan_models/station.dmd.yaml}\n"
+            + "".join(_model(*o) for o in objects))
+    return load_scenario(filename="scenarios.yaml",
+                         scenario_name="PickPlace", scenario_text=text)
+
+
+def render(objects):
+    return station_observation(scenario_with(objects))[2]
+
+
+def on_table(name, x, y, yaw_deg=0.0):
+    return (name, (x, y, S / 2), yaw_deg)
+
+
+def on_top(name, x, y, layer=1):
+    return (name, (x, y, S / 2 + layer * S))
+
+
+# --------------------------------------------------------------------------
+# Scene graph.
+
+GRAPH_SCENE = [
+    on_table("block_red", 0.42, -0.12), on_top("block_green", 0.42, -0.12),
+    on_table("block_orange", 0.33, -0.02, 20.0),
+    ("bin_blue", (0.50, 0.10, 0.0)),
+    ("block_blue", (0.50, 0.10, 0.005 + S / 2)),
+    ("bin_red", (0.32, 0.24, 0.0)),
+    ("block_yellow", (0.32, 0.24, 0.005 + S / 2)),
+    on_table("block_purple", 0.37, 0.09),
+]
+GRAPH_TRUTH = {
+    "block_red": ((0.42, -0.12), "table", "on"),
+    "block_green": ((0.42, -0.12), "block_red", "on"),
+    "block_orange": ((0.33, -0.02), "table", "on"),
+    "block_blue": ((0.50, 0.10), "bin_blue", "in"),
+    "block_yellow": ((0.32, 0.24), "bin_red", "in"),
+    "block_purple": ((0.37, 0.09), "table", "on"),
+}
+
+
+@pytest.fixture(scope="module")
+def graph_observation():
+    return render(GRAPH_SCENE)
+
+
+class TestSceneGraph:
+    def test_finds_every_block_and_its_support(self, graph_observation):
+        """Every visible block is found, placed within 1 cm, with its
+        support relation (on the table, on a block, in a bin)."""
+        scene = EmbeddedVlm().perceive(graph_observation)
+        assert scene.names("block") == sorted(GRAPH_TRUTH)
+        assert scene.names("bin") == ["bin_blue", "bin_red"]
+        for name, (xy, support, relation) in GRAPH_TRUTH.items():
+            obj = scene.get(name)
+            assert np.linalg.norm(obj.xy - xy) < 0.01, (name, obj.xy)
+            assert (obj.support, obj.relation) == (support, relation), name
+        assert abs(math.degrees(scene.get("block_orange").yaw) - 20) < 8
+
+    def test_reports_occlusion(self, graph_observation):
+        """Hidden parts are attributed to what is in front of them."""
+        scene = EmbeddedVlm().perceive(graph_observation)
+        purple = scene.get("block_purple")  # behind the blue bin
+        assert purple.occluded_by[0] == "bin_blue"
+        assert purple.visible_fraction < 0.8
+        assert scene.get("block_red").occluded_by == ("block_green",)
+        assert scene.get("block_green").visible_fraction > 0.95
+
+    def test_rgb_alone_gives_the_same_relations(self, graph_observation):
+        """Without depth (the camera model and support planes only) the
+        relations are the same, except a block hidden in its own colour's
+        bin."""
+        camera = CameraModel.from_observation(graph_observation)
+        scene = EmbeddedVlm().perceive(graph_observation.rgb, camera=camera)
+        for name, (xy, support, relation) in GRAPH_TRUTH.items():
+            if name == "block_blue":  # blue in the blue bin: one blob
+                continue
+            obj = scene.get(name)
+            assert np.linalg.norm(obj.xy - xy) < 0.01, (name, obj.xy)
+            assert (obj.support, obj.relation) == (support, relation), name
+
+
+# --------------------------------------------------------------------------
+# Task structure and proposals.
+
+PARTIAL_STACK = [
+    on_table("block_red", 0.42, -0.12), on_top("block_green", 0.42, -0.12),
+    on_table("block_blue", 0.36, 0.10), on_top("block_yellow", 0.36, 0.10),
+]
+
+
+@pytest.fixture(scope="module")
+def partial_stack():
+    return render(PARTIAL_STACK)
+
+
+class TestProposals:
+    def test_proposes_the_next_layer_in_order(self, partial_stack):
+        """Red and green are built: the next layer goes on green, and the
+        completed blocks are never moved."""
+        vlm = EmbeddedVlm()
+        goal = ("Stack the blocks: red at the bottom, then green, then "
+                "yellow, then blue.")
+        reply = vlm.action_proposal(goal, partial_stack, num_proposals=3)
+        assert len(reply.proposals) == 3
+        assert len({a.text for a in reply.proposals}) == 3
+        for action in reply.proposals:
+            assert (action.track_object, action.verb, action.target,
+                    action.relation) == ("block_yellow", "pick_place",
+                                         "block_green", "on")
+        assert not {"block_red", "block_green"} & set(reply.valid_objects)
+        structure = vlm.task_structure(goal, partial_stack)
+        assert structure.planning_mode.value == "strategic"
+        assert structure.is_coupled and structure.horizon == 2
+        assert structure.completed_subtasks == (
+            "red block on the table as the base",
+            "green block on the red block")
+
+    def test_clears_an_obstruction_first(self, partial_stack):
+        """Blue is next but yellow rests on it: yellow is moved off to free
+        table first, and nothing goes on the tower out of order."""
+        vlm = EmbeddedVlm()
+        reply = vlm.action_proposal(STACK, partial_stack, num_proposals=2)
+        first = reply.proposals[0]
+        assert first.track_object == "block_yellow"
+        assert first.relation in ("left_of", "right_of", "in_front_of",
+                                  "behind")
+        assert first.target == "block_blue"  # beside the base of its stack
+        assert all(a.target != "block_green" for a in reply.proposals)
+        assert "block_blue on" not in reply.dependency_analysis
+
+    def test_finished_task_proposes_finish(self, partial_stack):
+        """A complete task gives only FINISH proposals and task_complete."""
+        vlm = EmbeddedVlm()
+        goal = "Stack the red and green blocks in that order from the bottom"
+        reply = vlm.action_proposal(goal, partial_stack, num_proposals=2)
+        assert reply.task_complete
+        assert vlm.task_complete(goal, partial_stack).complete
+        assert not vlm.task_complete(STACK, partial_stack).complete
+        assert vlm.task_structure(goal, partial_stack).horizon == 0
+
+    def test_replies_pass_the_contract_schemas(self, partial_stack):
+        """Each reply is the contract's JSON, valid against its schema."""
+        vlm = EmbeddedVlm()
+        vlm.action_proposal(STACK, partial_stack, num_proposals=2)
+        vlm.task_structure(STACK, partial_stack)
+        prompt = vlm.video_prompt_extension(
+            Action("Put the blue block on the green block.", "block_blue",
+                   object="block_blue", target="block_green",
+                   relation="on"), partial_stack)
+        assert "robot" not in prompt.lower()
+        assert "blue block" in prompt
+        validate_reply("action_proposal", vlm.last_reply("action_proposal"),
+                       num_proposals=2)
+        validate_reply("task_structure", vlm.last_reply("task_structure"))
+        assert "proposals" in reply_schema("action_proposal",
+                                           num_proposals=2)["properties"]
+
+    def test_unparsable_instruction_is_a_failed_call(self, partial_stack):
+        """An instruction outside the grammar fails, naming the forms."""
+        with pytest.raises(VlmCallError, match="Accepted forms"):
+            EmbeddedVlm().task_structure("juggle the blocks", partial_stack)
+
+    def test_bare_frames_need_a_camera(self, partial_stack):
+        """A bare RGB array before any Observation is a clear failure."""
+        with pytest.raises(VlmCallError, match="no camera"):
+            EmbeddedVlm().task_complete(STACK, partial_stack.rgb)
+        vlm = EmbeddedVlm()
+        vlm.task_complete(STACK, partial_stack)  # learns the camera
+        assert not vlm.task_complete(STACK, partial_stack.rgb).complete
+
+
+# --------------------------------------------------------------------------
+# Rollout ranking.
+
+ROLLOUT_SCENE = [on_table("block_blue", 0.60, 0.15),
+                 on_table("block_yellow", 0.35, 0.20),
+                 on_table("block_red", 0.45, -0.10)]
+PLACE_BLUE = Action("Put the blue block on the yellow block.", "block_blue",
+                    object="block_blue", target="block_yellow",
+                    relation="on")
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    scenario = scenario_with(ROLLOUT_SCENE)
+    station, context, observation = station_observation(scenario)
+    source = PlantSnapshotSource(station_plant(station))
+    source.attach(context)
+    videos = {}
+    for artifact in ("clean", "wrong_object", "telekinesis"):
+        probabilities = {} if artifact == "clean" else {artifact: 1.0}
+        generator = TwinVideoGenerator(scenario.directives, source,
+                                       TwinVideoConfig(
+                                           width=320, height=180,
+                                           num_frames=9, severity="custom",
+                                           artifact_probabilities=(
+                                               probabilities),
+                                           render_hidden=False))
+        (video,) = generator.generate(observation, PLACE_BLUE, seed=0)
+        expected = [] if artifact == "clean" else [artifact]
+        assert video.metadata["artifacts"] == expected  # test-side only
+        videos[artifact] = video
+    return observation, videos
+
+
+class TestRolloutRanking:
+    def test_clean_rollout_outranks_artifacts(self, rollouts):
+        """A clean rollout ranks above one that moves the wrong object and
+        one that moves the block without contact (telekinesis)."""
+        observation, videos = rollouts
+        names = ["wrong_object", "clean", "telekinesis"]
+        candidates = [RolloutCandidate(i, videos[n])
+                      for i, n in enumerate(names)]
+        scores = EmbeddedVlm().rollout_ranking(
+            "put the blue block on the yellow block", PLACE_BLUE,
+            observation, candidates)
+        by_name = dict(zip(names, scores))
+        assert by_name["clean"].success
+        assert by_name["clean"].score >= 0.3
+        for bad in ("wrong_object", "telekinesis"):
+            assert not by_name[bad].success
+            assert by_name[bad].score < by_name["clean"].score
+        assert by_name["wrong_object"].correct_object_moved == 0.0
+        assert by_name["telekinesis"].physically_plausible == 0.0
+        assert by_name["telekinesis"].correct_object_moved == 1.0
+        assert "telekinesis" in by_name["telekinesis"].reason
+
+    def test_ranking_reads_pixels_only(self, rollouts):
+        """Stripping the videos' hidden channels and metadata changes
+        nothing: the ranking reads the frames."""
+        observation, videos = rollouts
+        plain = [RolloutCandidate(i, dc.replace(v, hidden={}, metadata={}))
+                 for i, v in enumerate(videos.values())]
+        full = [RolloutCandidate(i, v) for i, v in enumerate(videos.values())]
+        vlm = EmbeddedVlm()
+        assert vlm.rollout_ranking("g", PLACE_BLUE, observation, plain) == \
+            vlm.rollout_ranking("g", PLACE_BLUE, observation, full)
+
+
+# --------------------------------------------------------------------------
+# Verification and recovery.
+
+BLUE = on_table("block_blue", 0.45, 0.05)
+GREEN = on_table("block_green", 0.50, -0.15)
+PLACE_RED = Action("Put the red block on the blue block.", "block_red",
+                   object="block_red", target="block_blue", relation="on")
+
+
+def red_on_blue(dx=0.0, dy=0.0):
+    return ("block_red", (0.45 + dx, 0.05 + dy, 1.5 * S))
+
+
+@pytest.fixture(scope="module")
+def placements():
+    """Start, target and post-execution observations of PLACE_RED."""
+    return {
+        "start": render([BLUE, GREEN, on_table("block_red", 0.38, -0.12)]),
+        "target": render([BLUE, GREEN, red_on_blue()]),
+        "off_2cm": render([BLUE, GREEN, red_on_blue(0.02, 0.0)]),
+        "off_4mm": render([BLUE, GREEN, red_on_blue(0.0, -0.004)]),
+        "dropped": render([BLUE, GREEN, on_table("block_red", 0.45, 0.12)]),
+    }
+
+
+def verify(vlm, placements, current):
+    # The target is a bare frame, as a video's last frame is.
+    return vlm.transition_verification(PLACE_RED, placements["start"],
+                                       placements[current],
+                                       placements["target"].rgb)
+
+
+class TestVerification:
+    def test_two_centimetres_off_fails_as_misalignment(self, placements):
+        """A block placed 2 cm off its target pose fails (misalignment)."""
+        verdict = verify(EmbeddedVlm(), placements, "off_2cm")
+        assert not verdict.success
+        assert verdict.failure_mode == FailureMode.MISALIGNMENT
+        assert "20 mm" in verdict.reason or "19 mm" in verdict.reason or \
+            "21 mm" in verdict.reason
+
+    def test_within_five_millimetres_succeeds(self, placements):
+        """A block placed within 5 mm of its target pose succeeds."""
+        verdict = verify(EmbeddedVlm(), placements, "off_4mm")
+        assert verdict.success, verdict.reason
+        assert verdict.failure_mode == FailureMode.NONE
+
+    def test_no_change_and_dropped(self, placements):
+        """Nothing moved -> no_change; fallen to the table -> slippage."""
+        vlm = EmbeddedVlm()
+        assert verify(vlm, placements, "start").failure_mode == \
+            FailureMode.NO_CHANGE
+        assert verify(vlm, placements, "dropped").failure_mode == \
+            FailureMode.SLIPPAGE
+
+
+class TestRecovery:
+    def test_small_misalignment_gets_a_one_finger_poke(self, placements):
+        """2 cm off at the right height -> non-prehensile, one finger, the
+        contact pixel on the block's side opposite the correction."""
+        vlm = EmbeddedVlm()
+        current = placements["off_2cm"]
+        verdict = verify(vlm, placements, "off_2cm")
+        choice = vlm.recovery_policy("stack red on blue", PLACE_RED,
+                                     current, placements["target"].rgb,
+                                     verdict)
+        assert choice.mode == RecoveryMode.NON_PREHENSILE
+        assert choice.contact_finger == "index"
+        assert "thumb" not in choice.prompt
+        red = vlm.perceive(current).get("block_red")
+        camera = CameraModel.from_observation(current)
+        centre_px = camera.project([red.position_W])[0]
+        # The correction is -x (2 cm back onto the blue block).
+        correction_px = camera.project([red.position_W
+                                        + [-0.02, 0.0, 0.0]])[0] - centre_px
+        offset = np.asarray(choice.contact_pixel, float) - centre_px
+        assert float(offset @ correction_px) < 0  # the far side of the push
+        mask = vlm.perceive(current).masks["block_red"]
+        u, v = choice.contact_pixel
+        assert mask[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3].any()
+
+    def test_other_failures_get_other_recoveries(self, placements):
+        """Dropped -> grasp recovery; no change -> retry."""
+        vlm = EmbeddedVlm()
+        target = placements["target"].rgb
+        dropped = verify(vlm, placements, "dropped")
+        assert vlm.recovery_policy("g", PLACE_RED, placements["dropped"],
+                                   target, dropped).mode == \
+            RecoveryMode.GRASP
+        unchanged = Verdict(False, "nothing moved", FailureMode.NO_CHANGE)
+        assert vlm.recovery_policy("g", PLACE_RED, placements["start"],
+                                   target, unchanged).mode == \
+            RecoveryMode.RETRY
+
+
+# --------------------------------------------------------------------------
+# Determinism, emulated errors, the protocol and the honesty boundary.
+
+class TestModel:
+    def test_is_a_vision_language_model(self):
+        """EmbeddedVlm satisfies the protocol."""
+        assert isinstance(EmbeddedVlm(), VisionLanguageModel)
+
+    def test_deterministic_and_seeded_errors(self, placements):
+        """The same inputs give the same reply; error_rate 1 flips the
+        verdict (still on-schema); call_failure_rate 1 fails the call."""
+        assert verify(EmbeddedVlm(), placements, "off_4mm") == \
+            verify(EmbeddedVlm(), placements, "off_4mm")
+        wrong = EmbeddedVlm(EmbeddedVlmConfig(error_rate=1.0))
+        verdict = verify(wrong, placements, "off_4mm")
+        assert not verdict.success
+        validate_reply("transition_verification",
+                       wrong.last_reply("transition_verification"))
+        with pytest.raises(VlmCallError, match="emulated"):
+            verify(EmbeddedVlm(EmbeddedVlmConfig(call_failure_rate=1.0)),
+                   placements, "off_4mm")
+        with pytest.raises(ValueError, match="error_rate"):
+            EmbeddedVlm(EmbeddedVlmConfig(error_rate=2.0))
+
+    def test_reads_no_simulator_state(self):
+        """The reasoner's modules import no plant, station, twin or hidden
+        channel (DESIGN.md section 5)."""
+        folder = Path(__file__).resolve().parents[1] / "novaplan_drake" / \
+            "backends" / "vlm"
+        forbidden = ("pydrake.multibody", "pydrake.systems",
+                     "novaplan_drake.station", "novaplan_drake.backends."
+                     "embedded.twin_video", "novaplan_drake.backends."
+                     "embedded.hidden")
+        for name in ("embedded", "scene_graph", "instructions",
+                     "task_state", "rollout_analysis"):
+            tree = ast.parse((folder / f"{name}.py").read_text())
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom):
+                    modules = [node.module or ""]
+                elif isinstance(node, ast.Import):
+                    modules = [a.name for a in node.names]
+                else:
+                    continue
+                for module in modules:
+                    assert not module.startswith(forbidden), (name, module)
+            text = (folder / f"{name}.py").read_text()
+            for attribute in (".hidden", ".metadata"):  # GeneratedVideo's
+                assert not re.search(re.escape(attribute) + r"\b", text), \
+                    (name, attribute)
