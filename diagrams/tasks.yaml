@@ -155,7 +155,7 @@ Assembly:
   cameras: *task_cameras
 
 # The assembly's recovery variant: the same scene, but the task starts the
-# yellow (round) peg jammed, tilted ~14 degrees in the mouth of its hole.
+# yellow (round) peg jammed, tilted ~18 degrees in the mouth of its hole.
 AssemblyJammed:
   directives: *assembly_directives
   model_drivers: *task_drivers

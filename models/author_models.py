@@ -17,6 +17,15 @@ It writes, next to this file:
   and a Lucas-Kanade point tracker finds corners on it.
 * `scene/block_<colour>.sdf` and `scene/bin_<colour>.sdf`: the block and bin
   models, from one template each so that the variants cannot drift apart.
+* The task models (issue 7; see "Task models" below for their geometry and
+  contact design): `scene/slot_yellow.sdf` (the low-tolerance sorting
+  slot), `scene/cabinet.sdf` + `scene/drawer_{left,right}.sdf` (search and
+  drawer opening), `scene/board_red.sdf` + `scene/peg_{yellow,blue,green}.sdf`
+  (assembly), `scene/box_purple.sdf` (block insertion), `scene/mug_red.sdf`
+  + `scene/rack_blue.sdf`, `scene/cup_green.sdf` + `scene/saucer_yellow.sdf`,
+  `scene/can_blue.sdf` + `scene/plant.sdf`, and the textured meshes of the
+  pegs, mug, cup, can and drawer fronts (`scene/meshes/<name>.{obj,mtl,png}`,
+  speckled like the blocks for the point tracker).
 
 Everything is deterministic: numbers are written with fixed precision, random
 patterns come from generators seeded by name, and PNGs are written without
@@ -1167,12 +1176,16 @@ def drawer_parts(side):
     box_depth = depth - DRAWER_FRONT
     x_box = -DRAWER_FRONT - box_depth / 2
     z_wall = DRAWER_BOTTOM + t + DRAWER_WALL_HEIGHT / 2
-    bar_x, bar_y, bar_z = HANDLE_BAR
+    bar_x, bar_y, _ = HANDLE_BAR
     standoff = HANDLE_OFFSET - bar_x / 2
     front_mesh = _builder_trimesh(drawer_front_builder(side))
     return [
-        Part("front", "mesh", mesh_file=f"drawer_{side}.obj",
-             mesh=front_mesh, contact=WOOD),
+        # The textured front is a mesh visual; its collision is the box.
+        Part("front_visual_mesh", "mesh", mesh_file=f"drawer_{side}.obj",
+             mesh=front_mesh, collision=False),
+        Part("front", "box", (DRAWER_FRONT, width, front_height),
+             (-DRAWER_FRONT / 2, 0, DRAWER_BOTTOM + front_height / 2),
+             visual=False, massive=False, contact=WOOD),
         Part("floor", "box", (box_depth, width, t),
              (x_box, 0, DRAWER_BOTTOM + t / 2), rgb=DRAWER_WOOD,
              contact=WOOD),
@@ -1225,21 +1238,24 @@ places it in the cabinet (CABINET_XY in author_models.py).""",
 # size, 70 mm long (FMB's 100-150 mm shortened to the 85 mm stroke's reach),
 # inserted 30 mm deep into a board. Clearance 0.75 mm a side (1.5 mm on the
 # diameter); the pegs have a 1.5 mm x 45 degree chamfer round the bottom as
-# the only lead-in. Profiles are sized so that no peg enters another's hole.
+# the only lead-in. Profiles are sized so that no peg enters another's hole
+# at any yaw (by at least 0.5 mm of interference; the round peg is 39.6 mm so
+# that it is 0.55 mm too wide for the hexagon's hole while the hexagon's
+# corners are 0.7 mm too far out for the round hole).
 PEG_LENGTH = 0.07
 PEG_CHAMFER = 0.0015
 PEG_MASS = 0.08
 PEG_CLEARANCE = 0.00075
 # name -> (colour, sides, apothem, smooth); the round peg is a 32-gon.
 PEGS = {
-    "peg_yellow": ("yellow", 32, 0.020, True),  # round, 40 mm
+    "peg_yellow": ("yellow", 32, 0.0198, True),  # round, 39.6 mm
     "peg_blue": ("blue", 4, 0.018, False),  # square, 36 mm
     "peg_green": ("green", 6, 0.0185, False),  # hexagon, 37 mm across flats
 }
 PEG_PROFILES = {"peg_yellow": "round", "peg_blue": "square",
                 "peg_green": "hexagon"}
 # The holes: which peg, the sides of the hole polygon, and its y on the board.
-BOARD_HOLES = {"peg_yellow": (24, 0.08), "peg_blue": (4, 0.0),
+BOARD_HOLES = {"peg_yellow": (32, 0.08), "peg_blue": (4, 0.0),
                "peg_green": (6, -0.08)}
 BOARD_CELL = (0.12, 0.08)  # x, y of the board region round each hole
 BOARD_FLOOR = 0.005
@@ -1417,7 +1433,9 @@ def mug_builder(name):
                         MUG_FLOOR)
 
 
-def cup_like_parts(name, builder, radius, height, colour, extra=()):
+def cup_like_parts(name, radius, height, extra=()):
+    """A cup's parts: the textured open-cup visual `name`.obj, a solid
+    cylinder for collision, `extra` parts and support spheres."""
     mesh = trimesh.creation.cylinder(radius=radius, height=height)
     mesh.apply_translation([0, 0, height / 2])
     return ([Part("body_visual_mesh", "mesh", mesh_file=f"{name}.obj",
@@ -1444,8 +1462,7 @@ def mug_parts():
         Part("handle_outer", "box", (width, bar, z1 - z0 + 2 * bar),
              (0, y1 + bar / 2, (z0 + z1) / 2), rgb=rgb),
     ]
-    return cup_like_parts("mug_red", mug_builder("mug_red"), MUG_RADIUS,
-                          MUG_HEIGHT, "red", handle)
+    return cup_like_parts("mug_red", MUG_RADIUS, MUG_HEIGHT, handle)
 
 
 def mug_sdf():
@@ -1523,8 +1540,7 @@ def cup_builder(name):
 def cup_sdf(colour="green"):
     name = f"cup_{colour}"
     return model_sdf(
-        name, cup_like_parts(name, cup_builder(name), CUP_RADIUS, CUP_HEIGHT,
-                             colour), CUP_MASS,
+        name, cup_like_parts(name, CUP_RADIUS, CUP_HEIGHT), CUP_MASS,
         f"""A {colour} cup without a handle for NovaFlow's cup on saucer
 (tasks.md section 3): {2 * CUP_RADIUS} m across, {CUP_HEIGHT} m tall.
 Collision: a solid cylinder and support spheres; the visual is an open,

@@ -3,6 +3,7 @@
     novaplan demo pick-place [--headless] [--seed N] [--record F] [--json]
     novaplan imagine --action TEXT [--rollouts N] --out DIR
     novaplan bench station [--json]
+    novaplan bench grounding [--videos 20] [--seed 0] [--json]
     novaplan bench tasks --task all --method novaplan,novaflow --out DIR
     novaplan bench report DIR [--json]
     novaplan station run --scenario-file F --scenario-name N
@@ -73,6 +74,13 @@ def _bench_video(args) -> int:
     from novaplan_drake.bench.video import run_video_benchmark
     _print_result(run_video_benchmark(rollouts=args.rollouts,
                                       workers=args.workers), args.json)
+    return 0
+
+
+def _bench_grounding(args) -> int:
+    from novaplan_drake.bench.grounding import run_grounding_benchmark
+    _print_result(run_grounding_benchmark(videos=args.videos, seed=args.seed,
+                                          verbose=args.verbose), args.json)
     return 0
 
 
@@ -216,6 +224,19 @@ def make_parser() -> argparse.ArgumentParser:
     video.add_argument("--workers", type=int, default=2)
     video.add_argument("--json", action="store_true")
     video.set_defaults(handler=_bench_video)
+
+    grounding = benches.add_parser(
+        "grounding", help="accuracy of the grounding on twin videos with "
+                          "known motion (ADD, rotation, fingertip error, "
+                          "switching, seconds per 1280x720 video)")
+    grounding.add_argument("--videos", type=int, default=20,
+                           help="scripted object-flow videos (a quarter as "
+                                "many flip and hand videos, at least 4)")
+    grounding.add_argument("--seed", type=int, default=0)
+    grounding.add_argument("--verbose", action="store_true",
+                           help="a line per video while it runs")
+    grounding.add_argument("--json", action="store_true")
+    grounding.set_defaults(handler=_bench_grounding)
 
     # The task benchmark (docs in novaplan_drake/bench/tasks.py, report.py).
     from novaplan_drake.bench.report import add_bench_report_arguments

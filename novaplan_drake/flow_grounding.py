@@ -199,7 +199,7 @@ class FlowGroundingConfig:
 
     # --- re-anchoring on frame 0 (module notes, stage 3)
     reanchor: bool = True
-    reanchor_iterations: int = 2
+    reanchor_iterations: int = 3
     # A frame-0 point is seen in frame t when the frame-t depth at its
     # predicted pixel agrees with its predicted depth to this, m.
     reanchor_depth_tolerance_m: float = 0.005
@@ -824,7 +824,6 @@ class _FrameRegistration:
         """(X, inliers, support, rms) for frame t from a start, or None."""
         config = self.config
         intrinsics = self.intrinsics
-        tolerance = config.reanchor_depth_tolerance_m
         box = _mask_box(self.masks[frame], self.margin)
         if box is None:
             return None
@@ -840,7 +839,12 @@ class _FrameRegistration:
                                    np.ones(depth_t.shape, bool))
         cropped_t = _CroppedDepth(self.object_depth[frame])
         answer = None
-        for _ in range(config.reanchor_iterations):
+        for iteration in range(config.reanchor_iterations):
+            # The start may be off by a centimetre along the camera's rays
+            # (where 2D tracks say little): the first pass accepts depth
+            # disagreements three times larger.
+            tolerance = config.reanchor_depth_tolerance_m * (
+                3.0 if iteration == 0 else 1.0)
             # The warped view: frame 0's grey level at each frame-t object
             # pixel, where frame 0 saw the same surface point.
             p_C0 = _transform_points(inverse_rigid(X_estimate), p_Ct)
@@ -924,8 +928,9 @@ def reanchor_object_motions(
     flow's fit.
 
     Frame t starts from frame t-1's registered motion times the flow's own
-    step t-1 -> t (a short step, so the start is close), or, where the
-    flow has no fit, from frame t-1's motion continued at its velocity.
+    step t-1 -> t (a short step, so the start is close); failing that (or
+    where the flow has no fit) from frame t-1's motion continued at its
+    velocity, or held, or from the flow's own fit.
     Then, `reanchor_iterations` times: frame 0's object pixels are warped
     into frame t by the estimate (each frame-t object pixel is lifted with
     its depth, moved back to frame 0 and looked up there, where frame 0
@@ -952,22 +957,29 @@ def reanchor_object_motions(
     registration = _FrameRegistration(gray_frames, object_depth, masks,
                                       intrinsics, p_C0_points, config)
     for frame in range(1, num_frames):
+        # Starts, best first: the previous registration carried by the
+        # flow's own step; by its velocity; held still; the flow's fit.
         previous_ok = refined_valid[frame - 1]
+        starts = []
         if valid[frame] and valid[frame - 1] and previous_ok:
-            start = (refined[frame - 1] @ inverse_rigid(motions[frame - 1])
-                     @ motions[frame])
-        elif previous_ok:
-            step = np.eye(4)
+            starts.append(refined[frame - 1] @ inverse_rigid(
+                motions[frame - 1]) @ motions[frame])
+        if previous_ok:
             if frame >= 2 and refined_valid[frame - 2]:
-                step = refined[frame - 1] @ inverse_rigid(refined[frame - 2])
-            start = step @ refined[frame - 1]
-        elif valid[frame]:
-            start = motions[frame].copy()
-        else:
+                starts.append(refined[frame - 1] @ inverse_rigid(
+                    refined[frame - 2]) @ refined[frame - 1])
+            starts.append(refined[frame - 1].copy())
+        if valid[frame]:
+            starts.append(motions[frame].copy())
+        if not starts:
             methods.append("failed")
             refined[frame] = refined[frame - 1]
             continue
-        answer = registration.register(frame, start)
+        answer = None
+        for start in starts:
+            answer = registration.register(frame, start)
+            if answer is not None:
+                break
         if answer is not None:
             X, inliers, share, rms = answer
             refined[frame] = X

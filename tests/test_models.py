@@ -652,5 +652,158 @@ class TestAuthorScript(unittest.TestCase):
         self.assertLess(total, 5e6)
 
 
+# The task models of issue 7: file -> (mass, whether a free object).
+TASK_MODELS = {
+    "slot_yellow": 0.3, "cabinet": 3.0, "drawer_left": 0.4,
+    "drawer_right": 0.4, "peg_yellow": 0.08, "peg_blue": 0.08,
+    "peg_green": 0.08, "board_red": 2.0, "box_purple": 0.5,
+    "mug_red": 0.3, "rack_blue": 1.5, "cup_green": 0.15,
+    "saucer_yellow": 0.25, "can_blue": 0.4, "plant": 1.2,
+}
+# Textured task models and the hue class of their speckle texture.
+TASK_TEXTURES = {"drawer_left": "purple", "drawer_right": "green",
+                 "peg_yellow": "yellow", "peg_blue": "blue",
+                 "peg_green": "green", "mug_red": "red",
+                 "cup_green": "green", "can_blue": "blue"}
+
+
+class TestTaskModels(unittest.TestCase):
+    def test_task_models_parse_and_are_named(self):
+        """Each task model parses strictly into one model instance and one
+        body named like its file, with its mass, a physically valid
+        inertia, collision geometry and no actuators."""
+        for name, mass in TASK_MODELS.items():
+            with self.subTest(name):
+                scene = _Scene([PACKAGE + f"scene/{name}.sdf"], 1e-3,
+                               sap=True)
+                plant = scene.plant
+                self.assertEqual([plant.GetModelInstanceName(m)
+                                  for m in scene.models], [name])
+                (index,) = plant.GetBodyIndices(scene.models[0])
+                body = plant.get_body(index)
+                self.assertEqual(body.name(), name)
+                self.assertAlmostEqual(body.default_mass(), mass)
+                self.assertTrue(
+                    body.default_spatial_inertia().IsPhysicallyValid())
+                self.assertTrue(plant.GetCollisionGeometriesForBody(body))
+                self.assertEqual(plant.num_actuators(), 0)
+
+    def test_task_meshes_and_textures_exist(self):
+        """The task models' visual meshes exist with their MTL and PNG."""
+        urls = [PACKAGE + f"scene/{name}.sdf" for name in TASK_MODELS]
+        scene = _Scene(urls, 1e-3, sap=True)
+        inspector = scene.inspector
+        all_ids = GeometrySet(inspector.GetAllGeometryIds())
+        meshes = {Path(inspector.GetShape(g).source().path())
+                  for g in inspector.GetGeometryIds(all_ids, Role.kIllustration)
+                  if isinstance(inspector.GetShape(g), Mesh)}
+        self.assertEqual({m.stem for m in meshes}, set(TASK_TEXTURES))
+        for mesh in meshes:
+            self.assertTrue((mesh.parent / f"{mesh.stem}.mtl").is_file())
+            self.assertTrue((mesh.parent / f"{mesh.stem}.png").is_file())
+
+    def test_task_models_generated_and_up_to_date(self):
+        """Generating the task models twice gives the same bytes, equal to
+        the committed files; the older models' generation is unchanged."""
+        first = author_models.task_model_files()
+        self.assertEqual(first, author_models.task_model_files())
+        for relative, data in first.items():
+            with self.subTest(relative):
+                self.assertEqual(data, (models_dir() / relative).read_bytes())
+        everything = author_models.generate_files()
+        self.assertLessEqual(set(first), set(everything))
+        self.assertEqual(len(everything), 39 + len(first))
+
+    def test_task_textures_in_hue_class_with_corners(self):
+        """Each speckle texture is over 90% in its colour's hue class and
+        has at least 50 Shi-Tomasi corners."""
+        for name, colour in TASK_TEXTURES.items():
+            with self.subTest(name):
+                path = models_dir() / f"scene/meshes/{name}.png"
+                bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+                in_hue = np.zeros(hsv.shape[:2], bool)
+                for low, high in HUE_CLASSES[colour]:
+                    in_hue |= (hsv[..., 0] >= low) & (hsv[..., 0] <= high)
+                fraction = np.mean(in_hue & (hsv[..., 1] >= 100)
+                                   & (hsv[..., 2] >= 60))
+                self.assertGreater(fraction, 0.9)
+                gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+                corners = cv2.goodFeaturesToTrack(gray, 500, 0.01, 5)
+                self.assertGreaterEqual(len(corners), 50)
+
+    def test_drawer_slides(self):
+        """Each drawer slides along world +x on a prismatic joint to the
+        world, 0 .. 0.13 m, damped 5 N s/m, closed flush with the
+        cabinet's front (x 0.51)."""
+        for side, y in (("left", 0.0875), ("right", -0.0875)):
+            with self.subTest(side):
+                scene = _Scene([PACKAGE + f"scene/drawer_{side}.sdf"], 1e-3,
+                               sap=True)
+                joint = scene.plant.GetJointByName(f"drawer_{side}_slide")
+                self.assertEqual(joint.type_name(), "prismatic")
+                np.testing.assert_array_equal(joint.translation_axis(),
+                                              [1, 0, 0])
+                self.assertEqual(joint.position_lower_limits()[0], 0.0)
+                self.assertEqual(joint.position_upper_limits()[0], 0.13)
+                self.assertEqual(joint.default_damping_vector()[0], 5.0)
+                X_WD = scene.plant.EvalBodyPoseInWorld(
+                    scene.plant_context,
+                    scene.plant.GetBodyByName(f"drawer_{side}"))
+                np.testing.assert_allclose(X_WD.translation(),
+                                           [0.51, y, 0.0])
+
+    def test_board_holes_are_exact(self):
+        """Inside each hole polygon (0.2 mm from its walls) is free of the
+        board's geometry; 0.2 mm outside its walls is solid, up to the
+        top face (0.035)."""
+        am = author_models
+        scene = _Scene([PACKAGE + "scene/board_red.sdf"],
+                       welds=[("world", "board_red", RigidTransform())])
+        query = scene.query()
+        for peg, (sides, y) in am.BOARD_HOLES.items():
+            apothem = am.PEGS[peg][2] + am.PEG_CLEARANCE
+            for inset, solid in ((-0.0002, False), (0.0002, True)):
+                polygon = am.regular_polygon(sides, apothem + inset)
+                # Edge midpoints and vertices of the shifted polygon.
+                points = np.vstack([polygon, 0.5 * (
+                    polygon + np.roll(polygon, 1, axis=0))])
+                for x, py in points:
+                    for z in (0.006, 0.02, 0.034):
+                        distances = [d.distance for d in
+                                     query.ComputeSignedDistanceToPoint(
+                                         [x, py + y, z], 0.01)]
+                        inside = bool(distances) and min(distances) < 0
+                        self.assertEqual(inside, solid, (peg, x, py, z))
+
+    def test_pegs_fit_only_their_own_holes(self):
+        """At some yaw each peg's profile fits inside its own hole with
+        0.75 mm to spare (0.66 mm for the round peg, a 32-gon whose
+        corners reach past its 40 mm across the flats); no yaw fits it into
+        another peg's hole."""
+        am = author_models
+
+        def fits(peg, hole_peg):
+            sides, _ = am.BOARD_HOLES[hole_peg]
+            apothem = am.PEGS[hole_peg][2] + am.PEG_CLEARANCE
+            normals = [np.array([np.cos(a), np.sin(a)]) for a in
+                       2 * np.pi * np.arange(sides) / sides]
+            best = -np.inf
+            for yaw in np.radians(np.arange(0, 120, 0.5)):
+                c, s = np.cos(yaw), np.sin(yaw)
+                vertices = am.peg_polygon(peg) @ np.array([[c, s], [-s, c]])
+                reach = max(max(vertices @ n) for n in normals)
+                best = max(best, apothem - reach)
+            return best
+
+        for peg in am.PEGS:
+            for hole in am.PEGS:
+                margin = fits(peg, hole)
+                if peg == hole:
+                    self.assertGreater(margin, 0.00065, peg)
+                else:
+                    self.assertLess(margin, -0.0005, (peg, hole))
+
+
 if __name__ == "__main__":
     unittest.main()

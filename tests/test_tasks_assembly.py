@@ -155,7 +155,7 @@ class TestPegsInSimulation(unittest.TestCase):
                 task = get_task("assembly_jammed")
                 X = task.initial_poses(seed)["peg_yellow"]
                 self.assertAlmostEqual(np.degrees(np.arccos(
-                    X.rotation().matrix()[2, 2])), 14.24, delta=0.01)
+                    X.rotation().matrix()[2, 2])), 18.07, delta=0.01)
                 task, result = self.run_scene("assembly_jammed", seed)
                 self.assertEqual(result.details["inserted"], [])
                 self.assertEqual(result.progress, 0.0)

@@ -1,6 +1,7 @@
 """Every task's scenario: it builds, its seeded scene rests, its plan and
 instruction name the scene's objects (the tasks of issue 7)."""
 
+import json
 import unittest
 
 import numpy as np
@@ -87,6 +88,9 @@ class TestScenesRest(unittest.TestCase):
                 result = task.progress(plant, plant_context)
                 self.assertFalse(result.success)
                 self.assertLess(result.progress, 0.2)
+                # The runner writes the details into its JSON lines.
+                json.dumps({"success": result.success,
+                            "progress": result.progress, **result.details})
 
 
 class TestSeedsAndPlans(unittest.TestCase):

@@ -1,6 +1,6 @@
 """FMB-like multi-object multi-stage assembly, and its recovery variant.
 
-Three pegs of different profiles (models/scene/peg_*.sdf: round 40 mm,
+Three pegs of different profiles (models/scene/peg_*.sdf: round 39.6 mm,
 square 36 mm, hexagon 37 mm across the flats; 70 mm long, 1.5 mm bottom
 chamfer) go into the three holes of the welded red board
 (models/scene/board_red.sdf, at x 0.60, y 0; holes 30 mm deep with 0.75 mm
@@ -15,8 +15,8 @@ task observes the episode: with observations, success also needs every peg
 to have gone in after the ones before it in the order.
 
 The recovery variant starts the first peg of the order jammed in the mouth
-of its hole: tilted 14.2 degrees, its bottom 23 mm above the hole's floor
-(only ~7 mm in), wedged between the hole's wall and its rim. The pose is a
+of its hole: tilted 18 degrees, its bottom 24 mm above the hole's floor
+(only ~6 mm in), wedged between the hole's wall and its rim. The pose is a
 settled state of the simulation (see tests/test_tasks_assembly.py): it
 stays put, so the robot must pull the peg out and insert it again, or push
 it upright and in.
@@ -46,9 +46,9 @@ PEG_PROFILES = {"peg_yellow": "round", "peg_blue": "square",
                 "peg_green": "hexagon"}
 # The jammed peg's settled pose in its hole's frame, for a lean toward +y
 # (found by dropping it tilted 10 degrees 6 mm into the hole; it settles
-# here within 0.2 s and then moves < 0.05 mm in 2 s at any azimuth).
-JAMMED_X_HP = RigidTransform(RollPitchYaw(0.2485, 0.0, 0.0),
-                             [0.0, 0.00166, 0.0231])
+# here within 0.2 s and then moves < 0.03 mm in 1 s at any azimuth).
+JAMMED_X_HP = RigidTransform(RollPitchYaw(0.3153, 0.0, 0.0),
+                             [0.0, 0.00222, 0.02395])
 
 
 def peg_insertion(X_HP: RigidTransform, xy_tolerance=0.003,

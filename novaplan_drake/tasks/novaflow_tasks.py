@@ -89,7 +89,8 @@ class HangMugTask(Task):
         through = segment_crosses_box(X_MW @ X_W_root.translation(),
                                       X_MW @ X_W_tip.translation(),
                                       *MUG_HANDLE_OPENING)
-        return through, cylinder_lowest_z(X_WM, MUG_RADIUS, MUG_HEIGHT)
+        return bool(through), cylinder_lowest_z(X_WM, MUG_RADIUS,
+                                                MUG_HEIGHT)
 
     def progress(self, plant, plant_context) -> Progress:
         X_WM = body_pose(plant, plant_context, self.mug)
@@ -212,9 +213,9 @@ class CupSaucerTask(Task):
         p = (X_WS.inverse() @ X_WC).translation()
         distance = float(np.linalg.norm(p[:2]))
         upright = tilt_degrees(X_WC) <= self.tilt_tolerance_deg
-        on = (upright and distance <= self.xy_tolerance
-              and -0.003 <= p[2] - SAUCER_TOP <= 0.008)
-        return on, upright and distance <= SAUCER_RADIUS
+        on = bool(upright and distance <= self.xy_tolerance
+                  and -0.003 <= p[2] - SAUCER_TOP <= 0.008)
+        return on, bool(upright and distance <= SAUCER_RADIUS)
 
     def progress(self, plant, plant_context) -> Progress:
         on, near = self.state(body_pose(plant, plant_context, self.cup),
@@ -329,8 +330,8 @@ class WaterPlantTask(Task):
         over = bool(np.linalg.norm(offset[:2]) <= self.spout_radius
                     and self.spout_height[0] <= offset[2]
                     <= self.spout_height[1])
-        lifted = X_WC.translation()[2] >= self.lift_height
-        return lifted, over, over and pitch >= self.pour_pitch_deg
+        lifted = bool(X_WC.translation()[2] >= self.lift_height)
+        return lifted, over, bool(over and pitch >= self.pour_pitch_deg)
 
     def _measure(self, plant, plant_context):
         return self.pour_state(

@@ -48,7 +48,8 @@ class SortingTask(Task):
 
     name: str = "sorting"
     scenario_name: str = "Sorting"
-    instruction: str = "Put each block into the container of the matching color."
+    instruction: str = ("Put each block into the container of the matching "
+                        "color.")
     blocks: tuple = ("block_red", "block_blue", "block_yellow")
     containers: dict = dc.field(default_factory=lambda: {
         "block_red": "bin_red", "block_blue": "bin_blue",

@@ -697,12 +697,17 @@ class TwinScene:
             self.sensor_context).data[:, :, :3].copy()
         if not with_hidden:
             return rgb, None, None
+        return rgb, self.render_depth(), self.render_labels()
+
+    def render_depth(self) -> np.ndarray:
         depth = self.sensor.depth_image_32F_output_port().Eval(
             self.sensor_context).data[:, :, 0].copy()
         depth[~np.isfinite(depth)] = np.nan
-        labels = self.sensor.label_image_output_port().Eval(
+        return depth
+
+    def render_labels(self) -> np.ndarray:
+        return self.sensor.label_image_output_port().Eval(
             self.sensor_context).data[:, :, 0].astype(np.int32)
-        return rgb, depth, labels
 
 
 def _frame_key(frame: np.ndarray) -> str:
@@ -807,7 +812,8 @@ class TwinVideoGenerator:
         return self._render_plan(scene, plan, f"scripted {object_name}",
                                  seed, first_frame, None,
                                  Action(text=f"move {object_name}",
-                                        track_object=object_name))
+                                        track_object=object_name),
+                                 snapshot=self._snapshot_source())
 
     def _goal_from_last_frame(self, scene, snapshot, action, last_frame):
         remembered = self._memory.get(_frame_key(last_frame))
@@ -833,30 +839,24 @@ class TwinVideoGenerator:
                             goal_override=goal_override,
                             contact_finger=contact_finger)
         video = self._render_plan(scene, plan, prompt, seed, first_frame,
-                                  last_frame, action, overrides)
+                                  last_frame, action, overrides, snapshot)
         return video
 
     def _render_plan(self, scene: TwinScene, plan: RolloutPlan, prompt,
-                     seed, first_frame, last_frame, action, overrides=None):
+                     seed, first_frame, last_frame, action, overrides=None,
+                     snapshot=None):
         config = self._config
         T = len(plan.X_WO)
         width, height = scene.intrinsics.width, scene.intrinsics.height
         frames = np.zeros((T, height, width, 3), dtype=np.uint8)
-        with_hidden = config.render_hidden
-        depth = np.zeros((T, height, width), dtype=np.float32)
-        labels = np.zeros((T, height, width), dtype=np.int32)
         keypoints_C = np.zeros((T, 21, 3))
         keypoints_px = np.zeros((T, 21, 2))
-        visible = np.zeros((T, 21), dtype=bool)
         X_CW = scene.X_WC.inverse()
         K = scene.intrinsics.matrix()
         original = scene.objects()[plan.moved_object].X_WO
         for k in range(T):
-            scene.set_object_pose(plan.moved_object, plan.X_WO[k])
-            scene.set_hand(plan.X_WH[k] if plan.hand_rendered[k] else None,
-                           plan.postures[k])
-            rgb, frame_depth, frame_labels = scene.render(with_hidden)
-            frames[k] = rgb
+            self._pose_frame(scene, plan, k)
+            frames[k], _, _ = scene.render(False)
             if plan.X_WH[k] is not None:
                 p_W = keypoints_W(plan.X_WH[k], plan.postures[k])
                 p_C = (X_CW.rotation().matrix() @ p_W.T).T + (
@@ -864,29 +864,30 @@ class TwinVideoGenerator:
                 keypoints_C[k] = p_C
                 uv = (K @ p_C.T).T
                 keypoints_px[k] = uv[:, :2] / uv[:, 2:3]
-            if with_hidden:
-                depth[k] = frame_depth
-                labels[k] = frame_labels
-                if plan.hand_rendered[k] and plan.X_WH[k] is not None:
-                    visible[k] = self._keypoint_visibility(
-                        keypoints_C[k], keypoints_px[k], frame_depth)
         # Put the moved object back where the scene has it.
         scene.set_object_pose(plan.moved_object, original)
-        hand_mask = np.isin(labels, scene.hand_labels) if with_hidden else (
-            np.zeros((T, height, width), dtype=bool))
+        keypoints_px_image = keypoints_px
         if plan.warp is not None:
-            frames, depth, labels, hand_mask, keypoints_px = _apply_warp(
-                plan.warp, frames, depth, labels, hand_mask, keypoints_px)
+            frames, keypoints_px_image = _apply_warp_to_frames(
+                plan.warp, frames, keypoints_px)
         hidden_channels = {}
-        if with_hidden:
-            hidden_channels = {
-                hidden.DEPTH: depth, hidden.LABELS: labels,
-                hidden.LABEL_NAMES: dict(scene.label_names),
-                hidden.HAND_KEYPOINTS_C: keypoints_C,
-                hidden.HAND_KEYPOINTS_PX: keypoints_px,
-                hidden.HAND_MASK: hand_mask, hidden.HAND_VISIBLE: visible,
-                hidden.INTRINSICS: scene.intrinsics,
-                hidden.X_WC: scene.X_WC}
+        if config.render_hidden:
+            eager = {hidden.LABEL_NAMES: dict(scene.label_names),
+                     hidden.HAND_KEYPOINTS_C: keypoints_C,
+                     hidden.HAND_KEYPOINTS_PX: keypoints_px_image,
+                     hidden.INTRINSICS: scene.intrinsics,
+                     hidden.X_WC: scene.X_WC}
+
+            def render_depth_and_labels():
+                return self._render_hidden(scene, plan, snapshot, overrides,
+                                           keypoints_C, keypoints_px)
+
+            # Depth and labels cost two more renders per frame; only the
+            # rollouts that perception reads need them (the planner ranks
+            # many, grounds one), so they are rendered on first access.
+            hidden_channels = LazyHiddenChannels(
+                eager, (hidden.DEPTH, hidden.LABELS, hidden.HAND_MASK,
+                        hidden.HAND_VISIBLE), render_depth_and_labels)
         conditioning = (first_frame.rgb,) + (
             (last_frame,) if last_frame is not None else ())
         video = GeneratedVideo(
@@ -899,6 +900,40 @@ class TwinVideoGenerator:
                       "contact_finger": plan.contact_finger})
         self._remember(frames[-1], plan, overrides)
         return video
+
+    @staticmethod
+    def _pose_frame(scene, plan, k):
+        scene.set_object_pose(plan.moved_object, plan.X_WO[k])
+        scene.set_hand(plan.X_WH[k] if plan.hand_rendered[k] else None,
+                       plan.postures[k])
+
+    def _render_hidden(self, scene, plan, snapshot, overrides, keypoints_C,
+                       keypoints_px):
+        """Depth, labels, hand mask and keypoint visibility of a plan."""
+        T = len(plan.X_WO)
+        width, height = scene.intrinsics.width, scene.intrinsics.height
+        if snapshot is not None:
+            scene.pose_snapshot(snapshot)
+        for name, X_WO in (overrides or {}).items():
+            scene.set_object_pose(name, X_WO)
+        original = scene.objects()[plan.moved_object].X_WO
+        depth = np.zeros((T, height, width), dtype=np.float32)
+        labels = np.zeros((T, height, width), dtype=np.int32)
+        visible = np.zeros((T, 21), dtype=bool)
+        for k in range(T):
+            self._pose_frame(scene, plan, k)
+            depth[k] = scene.render_depth()
+            labels[k] = scene.render_labels()
+            if plan.hand_rendered[k] and plan.X_WH[k] is not None:
+                visible[k] = self._keypoint_visibility(
+                    keypoints_C[k], keypoints_px[k], depth[k])
+        scene.set_object_pose(plan.moved_object, original)
+        hand_mask = np.isin(labels, scene.hand_labels)
+        if plan.warp is not None:
+            depth, labels, hand_mask = _apply_warp_to_hidden(
+                plan.warp, depth, labels, hand_mask)
+        return {hidden.DEPTH: depth, hidden.LABELS: labels,
+                hidden.HAND_MASK: hand_mask, hidden.HAND_VISIBLE: visible}
 
     def _keypoint_visibility(self, p_C, px, depth_image):
         height, width = depth_image.shape
@@ -921,18 +956,31 @@ class TwinVideoGenerator:
             self._memory.popitem(last=False)
 
 
-def _apply_warp(warps, frames, depth, labels, hand_mask, keypoints_px):
-    """Applies per-frame affine warps about the image centre."""
-    T, height, width = frames.shape[:3]
+def _centred_affines(warps, width, height):
     center = np.array([width / 2, height / 2])
-    frames, depth, labels = frames.copy(), depth.copy(), labels.copy()
-    hand_mask, keypoints_px = hand_mask.copy(), keypoints_px.copy()
-    for k in range(T):
-        A = warps[k].copy()
+    for A in warps:
+        A = A.copy()
         A[:, 2] = center - A[:, :2] @ center
-        size = (width, height)
-        frames[k] = cv2.warpAffine(frames[k], A, size,
+        yield A
+
+
+def _apply_warp_to_frames(warps, frames, keypoints_px):
+    """Per-frame affine warps about the image centre, on the pixels."""
+    height, width = frames.shape[1:3]
+    frames, keypoints_px = frames.copy(), keypoints_px.copy()
+    for k, A in enumerate(_centred_affines(warps, width, height)):
+        frames[k] = cv2.warpAffine(frames[k], A, (width, height),
                                    borderMode=cv2.BORDER_REPLICATE)
+        keypoints_px[k] = keypoints_px[k] @ A[:, :2].T + A[:, 2]
+    return frames, keypoints_px
+
+
+def _apply_warp_to_hidden(warps, depth, labels, hand_mask):
+    """The same warps on the hidden channels (nearest neighbour)."""
+    height, width = depth.shape[1:3]
+    depth, labels, hand_mask = depth.copy(), labels.copy(), hand_mask.copy()
+    size = (width, height)
+    for k, A in enumerate(_centred_affines(warps, width, height)):
         depth[k] = cv2.warpAffine(depth[k], A, size, flags=cv2.INTER_NEAREST,
                                   borderValue=np.nan)
         labels[k] = cv2.warpAffine(labels[k].astype(np.float32), A, size,
@@ -940,8 +988,58 @@ def _apply_warp(warps, frames, depth, labels, hand_mask, keypoints_px):
                                    borderValue=-1).astype(np.int32)
         hand_mask[k] = cv2.warpAffine(hand_mask[k].astype(np.uint8), A, size,
                                       flags=cv2.INTER_NEAREST) > 0
-        keypoints_px[k] = keypoints_px[k] @ A[:, :2].T + A[:, 2]
-    return frames, depth, labels, hand_mask, keypoints_px
+    return depth, labels, hand_mask
+
+
+class LazyHiddenChannels(dict):
+    """Hidden channels, some of them computed on first access.
+
+    Behaves as a dict whose `lazy_keys` are always present; reading any of
+    them (or iterating) runs `compute` once and stores its results.
+    """
+
+    def __init__(self, eager: dict, lazy_keys, compute):
+        super().__init__(eager)
+        self._lazy_keys = frozenset(lazy_keys)
+        self._compute = compute
+
+    def _fill(self):
+        if self._compute is not None:
+            compute, self._compute = self._compute, None
+            super().update(compute())
+
+    def __getitem__(self, key):
+        if key in self._lazy_keys:
+            self._fill()
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        if key in self._lazy_keys:
+            self._fill()
+        return super().get(key, default)
+
+    def __contains__(self, key):
+        return key in self._lazy_keys or super().__contains__(key)
+
+    def __iter__(self):
+        self._fill()
+        return super().__iter__()
+
+    def __len__(self):
+        self._fill()
+        return super().__len__()
+
+    def keys(self):
+        self._fill()
+        return super().keys()
+
+    def items(self):
+        self._fill()
+        return super().items()
+
+    def values(self):
+        self._fill()
+        return super().values()
 
 
 def observation_from_station(station, context, camera_name: str,
