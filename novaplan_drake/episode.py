@@ -14,6 +14,7 @@ spent) and scores it with the task's ground-truth predicate.
 import dataclasses as dc
 import json
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -180,6 +181,10 @@ def run_episode(*, task_name: str = "stacking", method: str = "novaplan",
     if run_dir is None:
         run_dir = Path("runs") / f"{task_name}_{method}_{seed}"
     run_dir = Path(run_dir)
+    if run_dir.exists():
+        # A rerun of the same episode replaces its old record, so the folder
+        # never mixes two runs' steps.
+        shutil.rmtree(run_dir)
     meshcat = Meshcat() if (record or not headless) else None
     if meshcat is not None and not headless:
         print(f"Meshcat is at {meshcat.web_url()}", flush=True)
