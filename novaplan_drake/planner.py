@@ -159,6 +159,8 @@ class PlannerState:
     recoveries: int = 0
     regenerations: int = 0
     current_action: Action | None = None
+    # The step's sub-goal (recovery actions change current_action, not it).
+    step_action: Action | None = None
     reference: ReferenceVideo = dc.field(
         default_factory=ReferenceVideo.empty)
     next_reference_id: int = 1
@@ -279,6 +281,13 @@ def beam_search(vlm, video, goal: str, observation: Observation, *,
         return []
     best = max(pool, key=lambda b: (b.steps_to_goal == 0, b.score))
     return list(best.actions)
+
+
+def _action_key(action: Action | None):
+    if action is None:
+        return None
+    return (action.verb, action.track_object, action.target,
+            action.relation)
 
 
 def _accepts(function, name: str) -> bool:
@@ -542,11 +551,21 @@ class NovaPlanPlanner(LeafSystem):
             state.completed = True
             state.reason = completion.reason or "task complete"
             return True
+        if state.planning_mode == "strategic" and state.attempts == 0:
+            # A plan step that repeats a verified step (the look-ahead
+            # misjudged an imagined state) is dropped.
+            done = {_action_key(r.action) for r in state.history
+                    if r.success}
+            while (state.plan_index < len(state.plan) and _action_key(
+                    state.plan[state.plan_index]) in done):
+                self._log(state, now, "dropping a repeated plan step: "
+                          f"{state.plan[state.plan_index].text!r}")
+                state.plan_index += 1
         if state.planning_mode == "strategic" and state.plan_index < len(
                 state.plan) and state.attempts == 0:
             actions = [state.plan[state.plan_index]]
-        elif state.attempts > 0 and state.current_action is not None:
-            actions = [state.current_action]
+        elif state.attempts > 0 and state.step_action is not None:
+            actions = [state.step_action]
         else:
             start = time.perf_counter()
             proposals = self._vlm.action_proposal(
@@ -574,6 +593,7 @@ class NovaPlanPlanner(LeafSystem):
              "success": r.success, "seed": r.video.seed} for r in ranked])
         state.alternatives = ranked[1:]
         self._publish(state, ranked[0], observation)
+        state.step_action = ranked[0].action
         state.phase = Phase.GROUND
         return False
 
@@ -641,7 +661,8 @@ class NovaPlanPlanner(LeafSystem):
     def _verify(self, state, context, now) -> bool:
         config = self._config
         observation = self._observe(context)
-        record = StepRecord(index=state.step, action=state.current_action,
+        record = StepRecord(index=state.step,
+                            action=state.step_action or state.current_action,
                             attempts=state.attempts)
         if config.method == "novaflow":
             state.step += 1
@@ -653,8 +674,11 @@ class NovaPlanPlanner(LeafSystem):
             return False
         target = state.reference.video.frames[-1]
         start = time.perf_counter()
+        # Judged against the step's sub-goal (a recovery poke's own action
+        # is only the means).
         verdict = self._vlm.transition_verification(
-            state.current_action, state.start_observation, observation,
+            state.step_action or state.current_action,
+            state.start_observation, observation,
             imagined_observation(observation, target))
         _add_time(state.timings, "vlm", start)
         state.last_verdict = verdict
@@ -692,9 +716,10 @@ class NovaPlanPlanner(LeafSystem):
             return self._fail_step(state, now, "attempts exhausted")
         observation = self._observe(context)
         target_frame = state.reference.video.frames[-1]
+        step_action = state.step_action or state.current_action
         start = time.perf_counter()
         choice: RecoveryChoice = self._vlm.recovery_policy(
-            self._goal, state.current_action, observation,
+            self._goal, step_action, observation,
             imagined_observation(observation, target_frame),
             state.last_verdict)
         _add_time(state.timings, "vlm", start)
@@ -703,10 +728,11 @@ class NovaPlanPlanner(LeafSystem):
                                   f"recovery_{state.recoveries}.json",
                                   choice)
         self._log(state, now, f"recovery: {choice.mode.value}")
-        action = state.current_action
+        action = step_action
         if choice.mode == RecoveryMode.REPLAN:
             state.attempts = 0
             state.current_action = None
+            state.step_action = None
             if state.planning_mode == "strategic":
                 state.phase = Phase.START
             else:
@@ -758,6 +784,7 @@ class NovaPlanPlanner(LeafSystem):
             state.recoveries += 1
             state.attempts += 1
             state.current_action = None
+            state.step_action = None
             state.phase = Phase.PREPARE_STEP
             self._log(state, now, f"step failed ({reason}); re-planning it")
             return True

@@ -488,17 +488,25 @@ class TestGravityCompensatedOnce(unittest.TestCase):
             driver_removes)
         loopback = Loopback(scenario, robot_scenario=robot_scenario)
         loopback.run(0.6)
+        # The driver was being commanded to the end (its fallback, gravity
+        # compensation and damping, would hold the arm as well).
+        driver = loopback.robot.GetSubsystemByName("fr3.driver")
+        received, _, receipt_time, _ = driver.GetMyContextFromRoot(
+            loopback.context).get_discrete_state(0).get_value()
+        self.assertEqual(received, 1.0)
+        self.assertGreater(receipt_time, 0.6 - 0.005)
         q = loopback.true_q()
         return np.max(np.abs(q[:, -1] - np.array(
             scenario.initial_arm_positions)))
 
     def test_gravity_is_compensated_exactly_once(self):
         """Holding still: with the driver adding gravity (FCI) or removing
-        its estimate first, the arm holds; compensating twice sags."""
+        its estimate first, the arm holds; compensating twice does not."""
+        # Measured: 0 rad (the models agree exactly) in both cases.
         self.assertLess(self._hold_error(False, False), 1e-3)
         self.assertLess(self._hold_error(True, True), 1e-3)
         # The controller adds gravity and so does FCI: the arm is pushed
-        # up by g / K (measured: 0.03 rad at the shoulder).
+        # away by g / K (measured: 0.069 rad).
         self.assertGreater(self._hold_error(True, False), 0.01)
 
 
