@@ -44,6 +44,7 @@ from novaplan_drake.station import (
     station_plant,
 )
 from novaplan_drake.tasks import get_task
+from novaplan_drake.tasks.base import install_observer
 from novaplan_drake.visualization import EpisodeVisualizer
 
 LOGGER = logging.getLogger(__name__)
@@ -108,7 +109,8 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
     planner = builder.AddNamedSystem("planner", NovaPlanPlanner(
         goal=task.instruction, vlm=vlm, video=video, intrinsics=intrinsics,
         config=config, recorder=recorder, camera_name=camera_name,
-        oracle_plan=task.oracle_plan() if method == "novaflow" else None))
+        oracle_plan=(task.oracle_plan(seed=seed) if method == "novaflow"
+                     else None)))
 
     # The grounding of reference videos into motion.
     arm_model = MakeArmControlModel(scenario, station)
@@ -203,6 +205,9 @@ def run_episode(*, task_name: str = "stacking", method: str = "novaplan",
     plant_context = plant.GetMyMutableContextFromRoot(root)
     task.apply_initial_poses(plant, plant_context, seed)
     episode.snapshot_source.attach(root)
+    # Tasks judged over time (the watering can's pour, the assembly order)
+    # watch the ground truth through a simulator monitor.
+    install_observer(simulator, task, plant)
     planner_context = episode.planner.GetMyContextFromRoot(root)
     if meshcat is not None:
         meshcat.StartRecording(set_visualizations_while_recording=False)

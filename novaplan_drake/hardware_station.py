@@ -18,10 +18,13 @@ The arm speaks RobotLocomotion/drake-franka-driver's `lcmt_panda_status`
 and `lcmt_panda_command`. Commands are stamped with the wall clock when
 they are published, because the driver drops commands whose utime differs
 from its system clock by more than --expire_sec (Drake's PandaCommandSender
-stamps the diagram's time; shared/facts/drake-notes.md gotcha 9), and none
-is sent until a status has arrived or while the status is older than
-`max_status_age`: the driver's expiry then holds the last position (position
-mode) or falls back to gravity compensation and damping (torque mode).
+stamps the diagram's time; shared/facts/drake-notes.md gotcha 9). None is
+sent before a status has arrived or while the status is older than
+`max_status_age` (a command computed from a stale state is not safe); when
+the status goes stale the publisher sends expired commands instead, so that
+the driver drops its last command at once rather than applying it until
+--expire_sec: it then holds the last position (position mode) or falls back
+to gravity compensation and damping (torque mode).
 
 Gravity is compensated exactly once: in torque mode FCI adds gravity to
 every command, so the stack's JointImpedanceController runs with
@@ -212,9 +215,9 @@ class PandaCommandPublisher(LeafSystem):
     each; `status_ok` (1). Every `period` s it publishes the command with
     utime = the wall clock at that moment. While `status_ok` is 0 (no
     status yet, or a stale one) it sends no command; if it had been
-    commanding, it sends a stop instead: a command stamped utime = 0, which
-    the driver's --expire_sec check rejects at once, dropping its last
-    command (torque mode: gravity compensation and damping; position mode:
+    commanding, it sends a stop every period instead: a command stamped
+    utime = 0, which the driver's --expire_sec check rejects at once,
+    dropping its last command (torque mode: gravity compensation and damping; position mode:
     it holds the last position). Otherwise the driver would go on applying
     the last torque, computed from a stale state, until it expires. A
     command that is not finite is not sent either (logged as an error).

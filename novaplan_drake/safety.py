@@ -134,6 +134,7 @@ class ArmSafetyLimits:
         self.position_upper = upper - margin
         _, velocity_upper = model.velocity_limits()
         self.velocity_max = config.joint_velocity_fraction * velocity_upper
+        self._step_speed_max = self.velocity_max * (1 + 1e-6) + 1e-9
         self.effort_max = model.effort_limits()
         self.workspace_lower = np.asarray(config.workspace.lower, float)
         self.workspace_upper = np.asarray(config.workspace.upper, float)
@@ -187,15 +188,18 @@ class ArmSafetyLimits:
                             float(value), "finite values", "")]
         refusals = []
         lower, upper = self.position_lower, self.position_upper
-        outside = (q < lower) | (q > upper)
         step_speed = np.abs(q - q_previous) / dt
-        # A small tolerance for the round-off of integrated commands.
-        too_fast = np.abs(v) > self.velocity_max
-        step_too_fast = step_speed > self.velocity_max * (1 + 1e-6) + 1e-9
         deviation = np.abs(q - q_measured)
-        too_far = deviation > config.max_position_deviation
-        if np.any(outside | too_fast | step_too_fast | too_far):
+        # One test for the common case that every joint is fine; a small
+        # tolerance on the step allows the round-off of integrated commands.
+        if ((q < lower) | (q > upper) | (np.abs(v) > self.velocity_max)
+                | (step_speed > self._step_speed_max)
+                | (deviation > config.max_position_deviation)).any():
             n = self.num_joints
+            outside = (q < lower) | (q > upper)
+            too_fast = np.abs(v) > self.velocity_max
+            step_too_fast = step_speed > self._step_speed_max
+            too_far = deviation > config.max_position_deviation
             refusals += self._joint_refusals(
                 outside, q, "position",
                 [_range_text(lower[i], upper[i], "rad") for i in range(n)],

@@ -186,7 +186,7 @@ def _shape_corners(shape) -> np.ndarray:
                          shape.length() / 2 + shape.radius()])
     elif isinstance(shape, (Mesh, Convex)):
         import trimesh
-        mesh = trimesh.load(shape.filename(), force="mesh")
+        mesh = trimesh.load(str(shape.source().path()), force="mesh")
         return np.asarray(mesh.bounds) * shape.scale3()
     else:
         return np.zeros((1, 3))
