@@ -78,6 +78,7 @@ FR3Hardware: &FR3Hardware
         wait_timeout: 5.0
   safety:
     enabled: true
+    report_torque_rate: true
     workspace:
       # Over the table top (x in [-0.2, 1.2], y in [-0.5, 0.5]) within
       # reach; the TCP (the pad centre) stays 22 mm up, so the fingertips,

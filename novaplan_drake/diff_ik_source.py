@@ -238,12 +238,12 @@ class DifferentialIkTrajectorySource(LeafSystem):
             "q_desired", num_joints, self._calc_q_desired,
             prerequisites_of_calc={self.time_ticket(),
                                    self._robot_state.ticket()} | state_ticket)
-        self.DeclareVectorOutputPort("v_desired", num_joints,
-                                     self._calc_v_desired,
-                                     prerequisites_of_calc=state_ticket)
-        self.DeclareVectorOutputPort("a_desired", num_joints,
-                                     self._calc_a_desired,
-                                     prerequisites_of_calc=state_ticket)
+        self.DeclareVectorOutputPort(
+            "v_desired", num_joints, self._calc_v_desired,
+            prerequisites_of_calc={self.time_ticket()} | state_ticket)
+        self.DeclareVectorOutputPort(
+            "a_desired", num_joints, self._calc_a_desired,
+            prerequisites_of_calc={self.time_ticket()} | state_ticket)
         self.DeclareVectorOutputPort("gripper_opening", 1,
                                      self._calc_gripper_opening,
                                      prerequisites_of_calc=state_ticket)
@@ -278,7 +278,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
             new.v = np.zeros(self._num_joints)
             new.v_previous = np.zeros(self._num_joints)
         # Advance the commanded position to now before deciding anything.
-        new.q = new.q + new.v * (now - new.sample_time)
+        new.q = self._commanded_position(new, now)
         new.sample_time = now
         new.v_previous = new.v
         new.v = np.zeros(self._num_joints)
@@ -385,7 +385,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
                 f"trajectory {trajectory.id} ({result.status})"))
             return
         new.v = np.array(result.joint_velocities).reshape(-1)
-        q_next = new.q + new.v * config.period
+        q_next = new.q + 0.5 * (new.v_previous + new.v) * config.period
         plant.SetPositions(plant_context, q_next)
         X_WE_reached = plant.CalcRelativeTransform(
             plant_context, plant.world_frame(), self._frame)
@@ -416,26 +416,52 @@ class DifferentialIkTrajectorySource(LeafSystem):
     def _tracking(self, context) -> TrackingState:
         return context.get_abstract_state(self._state_index).get_value()
 
+    # Between IK steps the commanded velocity ramps from the last step's
+    # value to the new one over one period (and the position follows it),
+    # so the controller sees a continuous velocity and a bounded
+    # acceleration instead of a staircase: its torque then changes smoothly
+    # (FR3's torque-rate limit is 1000 N m/s).
+
+    def _ramp(self, tracking: TrackingState, time: float):
+        """(tau, dt): time into the ramp (<= period) and since the sample."""
+        dt = max(time - tracking.sample_time, 0.0)
+        return min(dt, self._config.period), dt
+
+    def _commanded_position(self, tracking: TrackingState, time: float):
+        tau, dt = self._ramp(tracking, time)
+        v_previous = (tracking.v_previous if tracking.v_previous.size
+                      else tracking.v)
+        acceleration = (tracking.v - v_previous) / self._config.period
+        return (tracking.q + v_previous * tau + 0.5 * acceleration * tau ** 2
+                + tracking.v * (dt - tau))
+
     def _calc_q_desired(self, context, output):
         tracking = self._tracking(context)
         if tracking.q.size == 0:
             output.SetFromVector(self._robot_state.Eval(context)[
                 :self._num_joints])
             return
-        # Between IK steps the command moves on at the step's velocity, so
-        # the controller sees a smooth reference rather than a staircase.
-        dt = min(max(context.get_time() - tracking.sample_time, 0.0),
-                 self._config.period)
-        output.SetFromVector(tracking.q + tracking.v * dt)
+        output.SetFromVector(self._commanded_position(tracking,
+                                                      context.get_time()))
 
     def _calc_v_desired(self, context, output):
         tracking = self._tracking(context)
-        output.SetFromVector(tracking.v if tracking.v.size
-                             else np.zeros(self._num_joints))
+        if tracking.v.size == 0:
+            output.SetFromVector(np.zeros(self._num_joints))
+            return
+        v_previous = (tracking.v_previous if tracking.v_previous.size
+                      else tracking.v)
+        tau, _ = self._ramp(tracking, context.get_time())
+        output.SetFromVector(v_previous + (tracking.v - v_previous) * tau
+                             / self._config.period)
 
     def _calc_a_desired(self, context, output):
         tracking = self._tracking(context)
         if tracking.v.size == 0 or tracking.v_previous.size == 0:
+            output.SetFromVector(np.zeros(self._num_joints))
+            return
+        tau, _ = self._ramp(tracking, context.get_time())
+        if tau >= self._config.period:
             output.SetFromVector(np.zeros(self._num_joints))
             return
         output.SetFromVector((tracking.v - tracking.v_previous)

@@ -14,8 +14,10 @@ The pipeline, stage by stage (each a plain function below):
 1. Depth. The depth backend's per-frame depth of the video; relative depth
    is calibrated to metres on frame 0 against the observation's sensor
    depth by the affine RANSAC fit D = s D_gen + b (grounding/depth.py),
-   leaving out the hand and any pixel where frame 0 disagrees with the
-   observation's image.
+   leaving out every pixel where frame 0 disagrees with the observation's
+   image (a hand, or a generation artifact: neither is in the real frame).
+   The object's depth is then averaged over its own pixels (the
+   estimator's per-pixel noise is about 1% of the depth).
 2. Object flow. The segmenter's mask of `action.track_object`, query
    points in its eroded frame-0 mask, 2D tracks from the point tracker
    (visible only on the mask), lifted with the calibrated depth at
@@ -30,27 +32,42 @@ The pipeline, stage by stage (each a plain function below):
    misalignment of the frame-0 points between that view and frame t, and
    the motion is re-fit to the frame-0 points, a few times. The error no
    longer accumulates: each frame's motion is measured against frame 0.
+   A frame counts as valid only when this registration confirms it (half
+   of the frame-0 points expected in view agree): an object that jumps
+   between frames (an implausible flip) cannot be registered, while a
+   hand covering part of it only takes points out of view; frames the
+   tracks lost under a hand can be recovered the same way.
 4. Switching (grounding/switching.py): hand flow when the object flow is
    invalid or an adjacent-frame rotation exceeds theta_max (45 degrees);
    OBJECT_FLOW_ONLY (NovaFlow) never switches; NON_PREHENSILE always uses
    the hand.
-5. Hand flow (grounding/hand.py): the hand estimator's keypoints, contact
-   onset from the object masks, the contact fingertip and its scale by the
-   dual-anchor calibration, translation from the fingertip, rotation from
-   the palm.
+5. Hand flow (grounding/hand.py): the hand estimator's keypoints; the
+   interaction interval from the object's motion in the 2D tracks
+   (NovaPlan's motion onset, interop 7.3; the object-mask change where
+   there are no tracks); the contact fingertip (NovaPlan's largest-scale
+   rule) and its scale by the dual-anchor calibration, with the surface
+   moved a finger radius towards the camera (the keypoints are the
+   fingers' centres); translation from the fingertip, rotation from the
+   palm; the poses smoothed over time by a local quadratic fit (the
+   estimator jitters, the hand moves fast).
 6. Grasp selection on the REAL frame: the track object's points in the
    observation's depth (its pixels are the video's frame-0 mask, since the
    video starts from that frame) go to the grasp proposer with the scene
    cloud; each candidate, best first, is checked along the whole object
    path (see `check_grasp_along_path`): approach tilt, clearance above the
    support, the arm's reach, inverse kinematics with the arm's model when
-   one is given, and the gripper's boxes against the scene cloud.
+   one is given, and the gripper's boxes against the scene cloud. Hand
+   flow that carries the object uses the same grasp selection, along the
+   object path the hand's motion implies.
 7. The end-effector path: pre-grasp above the grasp (X_WE[0], where the
    motion source's transit ends), approach, dwell while the gripper closes,
    the carry X_WE(t) = X_WO(t) X_OE along the video's moving frames (the
    static lead-in and tail are trimmed), release and retreat. Execution is
    `time_scale` times slower than the video, and slower still where the
    carry would exceed the configured Cartesian speeds.
+   GroundedMotion.quality["path_frame_indices"] gives each pose's video
+   frame (-1 for the poses the grounding adds), which is what the
+   relative_ee_transforms conversion below exports.
 
 Non-prehensile pushes have no grasp: the closed gripper acts as the finger.
 Its pushing point F is on the TCP's z axis `push_point_ahead_of_tcp_m` ahead
@@ -116,7 +133,6 @@ from novaplan_drake.grounding.switching import (
     choose_motion_source_for_estimate,
 )
 from novaplan_drake.grounding.transforms import (
-    array_to_rigid_transforms,
     relative_to_absolute_transforms,
     world_poses_from_camera_deltas,
     world_poses_to_camera_deltas,
@@ -231,11 +247,11 @@ class FlowGroundingConfig:
     hand_selection_rule: str = "largest_scale"
     # The keypoints are the fingers' centres, not their skin: the surface
     # a fingertip is anchored to is moved this far towards the camera.
-    fingertip_radius_m: float = 0.009
+    fingertip_radius_m: float = 0.010
     # The hand estimator's keypoints jitter from frame to frame (more so
     # where occluded): the hand flow's poses are smoothed over time by a
     # Gaussian of this many frames (0: not at all).
-    hand_smoothing_sigma_frames: float = 1.5
+    hand_smoothing_sigma_frames: float = 2.0
 
     # --- grasp selection
     max_grasp_candidates: int = 20
@@ -317,6 +333,11 @@ class FlowGroundingConfig:
                 f"FlowGroundingConfig.hand_interval must be "
                 f"'tracks_then_masks' or 'masks', got "
                 f"{self.hand_interval!r}")
+        if self.hand_selection_rule not in ("largest_scale", "nearest"):
+            raise ValueError(
+                f"FlowGroundingConfig.hand_selection_rule must be "
+                f"'largest_scale' or 'nearest', got "
+                f"{self.hand_selection_rule!r}")
         if self.depth_calibration not in ("ransac_affine", "median_scale"):
             raise ValueError(
                 f"FlowGroundingConfig.depth_calibration must be "

@@ -276,9 +276,10 @@ class ArmSafetyLimits:
             refusals += self._joint_refusals(
                 over, tau, "torque",
                 [f"{x:.4f} N m" for x in self.effort_max], "N m")
-            refusals += self._joint_refusals(
-                too_fast, rate, "torque rate",
-                [f"{max_rate:.4f} N m/s"] * n, "N m/s")
+            if self.config.report_torque_rate:
+                refusals += self._joint_refusals(
+                    too_fast, rate, "torque rate",
+                    [f"{max_rate:.4f} N m/s"] * n, "N m/s")
         target = np.clip(tau, -self.effort_max, self.effort_max)
         max_step = max_rate * dt
         sent = tau_previous + np.clip(target - tau_previous, -max_step,

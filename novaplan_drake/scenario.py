@@ -168,6 +168,11 @@ class SafetyConfig:
     max_tcp_rotational_speed: float = 2.5  # rad/s
     # FR3 torque rate limit, N m / s (hardware.md section 2).
     max_torque_rate: float = 1000.0
+    # Report torque-rate shaping as refusals (logged, counted). FCI's own
+    # rate limiter shapes torques silently (libfranka's limitRate); the
+    # hardware scenarios report it, the simulated ones only shape, since a
+    # 1 kHz impedance loop meets the limit in every fast move.
+    report_torque_rate: bool = False
     # The TCP must stay inside this box.
     workspace: WorkspaceBox = dc.field(default_factory=WorkspaceBox)
     # Hold position when the upstream's heartbeat has not advanced for

@@ -121,7 +121,7 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self.assertEqual(self._tracking().status, MotionStatus.IDLE)
 
     def test_tracks_a_line_to_the_end(self):
-        """A 10 cm line is followed within 1 mm and ends DONE at its end."""
+        """A 10 cm line is followed within 2 mm and ends DONE at its end."""
         schedule = GripperSchedule(np.array([0.0, 0.5]),
                                    np.array([0.085, 0.02]))
         trajectory = straight_line(self.X_WE0, [0.1, 0.05, -0.1], 1.0,
@@ -130,7 +130,9 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self._step(400)
         tracking = self._tracking()
         self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
-        self.assertLess(tracking.peak_pose_error, 1e-3)
+        # The command looks one IK step ahead and ramps its velocity over
+        # the step, so it lags the path by about one step's travel.
+        self.assertLess(tracking.peak_pose_error, 2e-3)
         q_final = self.dut.GetOutputPort("q_desired").Eval(self.context)
         translation, rotation = pose_error(self._tcp(q_final),
                                            trajectory.X_WE[-1])
@@ -190,16 +192,23 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self.assertIn("does not follow", tracking.reason)
 
     def test_q_desired_interpolates_between_updates(self):
-        """Between IK steps q_desired moves on at the step's velocity."""
+        """Between IK steps the velocity ramps and q_desired follows it."""
         trajectory = straight_line(self.X_WE0, [0.0, 0.0, -0.1], 1.0)
         self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
         self._step(20)
         tracking = self._tracking()
-        q_at_sample = tracking.q
-        self.context.SetTime(tracking.sample_time + 0.5 * self.config.period)
+        period = self.config.period
+        self.context.SetTime(tracking.sample_time + 0.5 * period)
         q_mid = self.dut.GetOutputPort("q_desired").Eval(self.context)
+        v_mid = self.dut.GetOutputPort("v_desired").Eval(self.context)
+        a_mid = self.dut.GetOutputPort("a_desired").Eval(self.context)
+        a = (tracking.v - tracking.v_previous) / period
+        np.testing.assert_allclose(a_mid, a)
+        np.testing.assert_allclose(v_mid, tracking.v_previous + 0.5 * period
+                                   * a)
         np.testing.assert_allclose(
-            q_mid, q_at_sample + tracking.v * 0.5 * self.config.period)
+            q_mid, tracking.q + tracking.v_previous * 0.5 * period
+            + 0.5 * a * (0.5 * period) ** 2)
 
 
 if __name__ == "__main__":

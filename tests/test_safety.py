@@ -66,7 +66,8 @@ class TestArmSafetyLimits(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.model = make_model()
-        cls.limits = ArmSafetyLimits(cls.model, SafetyConfig())
+        cls.limits = ArmSafetyLimits(cls.model, SafetyConfig(
+            report_torque_rate=True))
 
     def _check(self, q, v=ZERO, q_previous=None, q_measured=None):
         q = np.asarray(q, float)
@@ -350,7 +351,8 @@ class TestCommandSafetyFilter(unittest.TestCase):
 
 class TestTorqueSafetyFilter(unittest.TestCase):
     def setUp(self):
-        self.dut = TorqueSafetyFilter(make_model(), SafetyConfig())
+        self.dut = TorqueSafetyFilter(make_model(), SafetyConfig(
+            report_torque_rate=True))
         self.context = self.dut.CreateDefaultContext()
 
     def _request(self, tau):
