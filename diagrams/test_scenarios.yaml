@@ -74,3 +74,32 @@ OneOfEverything:
     publish_contacts: false
   initial_arm_positions: [0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.785]
   initial_gripper_opening: 0.05
+  hardware: false
+  # Used only with hardware: true (see diagrams/hardware.yaml).
+  hardware_interface: {}
+  safety:
+    enabled: true
+    period: 0.001
+    joint_position_margin: 0.005
+    joint_velocity_fraction: 1.0
+    max_position_deviation: 0.2
+    max_tcp_translational_speed: 3.0
+    max_tcp_rotational_speed: 2.5
+    max_torque_rate: 1000.0
+    report_torque_rate: false
+    workspace:
+      lower: [-0.2, -0.5, 0.0]
+      upper: [0.9, 0.5, 1.0]
+    watchdog_timeout: 0.05
+  backends:
+    video: !TwinVideoConfig
+      width: 320
+      height: 180
+      severity: clean
+    depth: !EmbeddedDepthConfig {}
+    segmenter: !EmbeddedSegmenterConfig {}
+    point_tracker: !LucasKanadeConfig {}
+    hand: !EmbeddedHandPoseConfig {}
+    grasp: {}
+    vlm:
+      backend: embedded

@@ -22,7 +22,7 @@ GUARDED = [
     "backends/embedded/depth_estimator.py",
     "backends/embedded/segmenter.py", "backends/embedded/point_tracker.py",
     "backends/embedded/hand_pose.py", "backends/embedded/grasp_proposer.py",
-    "planning",
+    "planning", "safety.py", "visualization.py",
 ]
 
 FORBIDDEN_MODULES = (
