@@ -215,7 +215,7 @@ class FlowGroundingConfig:
 
     # --- re-anchoring on frame 0 (module notes, stage 3)
     reanchor: bool = True
-    reanchor_iterations: int = 3
+    reanchor_iterations: int = 2
     # A frame-0 point is seen in frame t when the frame-t depth at its
     # predicted pixel agrees with its predicted depth to this, m.
     reanchor_depth_tolerance_m: float = 0.005
@@ -2011,7 +2011,6 @@ def _push_motion(reference, hand, config, arm_model, quality):
     return GroundedMotion(
         id=reference.id, source=MotionSourceKind.HAND, valid=True,
         times=times, X_WE=X_WE, gripper=gripper, X_OE=None, quality=quality)
-
 
 
 # ---------------------------------------------------------------------------

@@ -288,13 +288,10 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
                          f"of the scene (known: {sorted(objects)})")
     target = objects.get(action.target)
     relation = action.relation or ("on" if target is not None else "")
-    # Keep the object's upright orientation; turn it to the nearest 90
-    # degrees of the target's yaw (as a person squaring a stack would).
+    # Keep the object's orientation: the hand carries it without turning it
+    # (a placement is judged by position; a turn would only add the
+    # rotation a grounding must recover).
     yaw = RollPitchYaw(obj.X_WO.rotation()).yaw_angle()
-    if target is not None:
-        target_yaw = RollPitchYaw(target.X_WO.rotation()).yaw_angle()
-        yaw = target_yaw + np.round((yaw - target_yaw) / (np.pi / 2)) * (
-            np.pi / 2)
     R_goal = RotationMatrix.MakeZRotation(yaw)
     center_offset_O = 0.5 * (obj.lower_O + obj.upper_O)
     half_height = obj.half_extents[2]
