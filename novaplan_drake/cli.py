@@ -9,6 +9,7 @@
     novaplan station run --scenario-file F --scenario-name N
     novaplan vlm ask --contract NAME --image PNG [--depth NPY] \
         --instruction TEXT
+    novaplan handoff --run-dir RUN [--observation-dir OBS] --scenario FILE
 
 Every subcommand that produces a result prints it as one JSON object on the
 last line with --json, so scripts and benchmarks can read it.
@@ -130,6 +131,36 @@ def _backends_check(args) -> int:
             print(f"{state} {row['role']:<14} {row['implementation']}{url}"
                   f"  {row['detail']}")
     return 0 if all(row["answers"] for row in rows) else 1
+
+
+def _handoff(args) -> int:
+    from novaplan_drake.handoff import run_handoff_command
+    return run_handoff_command(args)
+
+
+_HANDOFF_DESCRIPTION = """\
+Act as the external system (the robot side) of NovaPlan's online execution
+context (shared/facts/novaplan-interop.md sections 1-2). At start-up it
+captures the camera and writes NovaPlan's input sample
+(<SAMPLE>/step_001/start.png, start_depth.png in uint16 millimetres,
+config.json with the intrinsics fx, fy, cx, cy and depth_scale). It then
+polls RUN/step_*/observation_request*.json (normal and recovery requests);
+for each awaiting request it checks the relative_ee_transforms file against
+the request's SHA-256, maps the camera-frame deltas to the robot base with
+the camera pose (X_WE[k] = X_WC delta[k] X_CW X_WE[k-1]), grasps the
+track object first when execution_step.json says object flow (colour
+segmentation of the track object's name, the top-scored reachable
+antipodal grasp, the gripper closed before the motion and opened after
+it), executes the motion through the Drake diagram (simulation by default,
+the FR3 over LCM with a hardware scenario), then writes rgb.png, depth.npy
+(float32 metres), config.json and last, atomically, READY echoing the
+request_id into the request's write_bundle_to (OBS/<observation_id>/). A
+request that cannot be executed (missing or mismatched transforms, a bad
+field, no reachable grasp) is answered with the unchanged observation and
+READY status "not_executed" plus the reason (--on-error skip leaves it
+unanswered); a request without a usable request_id is logged. Run NovaPlan
+with the options printed on the first line (--input_frame, --sample_root,
+--output_dir RUN, --observation_dir OBS, --observation_wait_seconds)."""
 
 
 def _vlm_ask(args) -> int:
@@ -264,6 +295,43 @@ def make_parser() -> argparse.ArgumentParser:
                      help="write the diagram's Graphviz here")
     run.add_argument("--json", action="store_true")
     run.set_defaults(handler=_station_run)
+
+    handoff = commands.add_parser(
+        "handoff", help="be NovaPlan's robot side: serve its observation "
+                        "requests by executing them in the diagram",
+        description=_HANDOFF_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    handoff.add_argument("--run-dir", required=True, metavar="RUN",
+                         help="NovaPlan's --output_dir (RUN)")
+    handoff.add_argument("--observation-dir", metavar="OBS",
+                         help="NovaPlan's --observation_dir (default "
+                              "RUN/external_observations)")
+    handoff.add_argument("--scenario", default="scenarios.yaml",
+                         metavar="FILE",
+                         help="a scenario YAML file or a name in diagrams/ "
+                              "(hardware.yaml: the real FR3)")
+    handoff.add_argument("--scenario-name",
+                         help="the scenario in the file (default PickPlace "
+                              "if defined, else the file's first)")
+    handoff.add_argument("--scenario-text", default="{}",
+                         help="YAML overrides applied after the file")
+    handoff.add_argument("--sample-root",
+                         help="where to write the initial sample (default "
+                              "RUN/handoff_sample)")
+    handoff.add_argument("--camera", help="the camera to observe with "
+                                          "(default the scenario's first)")
+    handoff.add_argument("--poll-seconds", type=float, default=0.25)
+    handoff.add_argument("--fps", type=float, default=16.0,
+                         help="NovaPlan's --fps: frame index / fps is time")
+    handoff.add_argument("--on-error", choices=["answer", "skip"],
+                         default="answer")
+    handoff.add_argument("--max-request-age", type=float, metavar="S",
+                         help="skip awaiting requests older than this")
+    handoff.add_argument("--max-requests", type=int,
+                         help="exit after answering this many requests")
+    handoff.add_argument("--exit-after-idle", type=float, metavar="S",
+                         help="exit after this long without a request")
+    handoff.set_defaults(handler=_handoff)
 
     vlm = commands.add_parser(
         "vlm", help="try the vision-language model role by hand")
