@@ -47,9 +47,11 @@ The pipeline, stage by stage (each a plain function below):
    there are no tracks); the contact fingertip (NovaPlan's largest-scale
    rule) and its scale by the dual-anchor calibration, with the surface
    moved a finger radius towards the camera (the keypoints are the
-   fingers' centres); translation from the fingertip, rotation from the
-   palm; the poses smoothed over time by a local quadratic fit (the
-   estimator jitters, the hand moves fast).
+   fingers' centres); where the object hides the contact fingertip (a
+   push from the far side), the fingertip is scaled by the hand's own
+   depth instead; translation from the fingertip, rotation from the palm;
+   the poses smoothed over time by a local quadratic fit (the estimator
+   jitters, the hand moves fast).
 6. Grasp selection on the REAL frame: the track object's points in the
    observation's depth (its pixels are the video's frame-0 mask, since the
    video starts from that frame) go to the grasp proposer with the scene
@@ -147,6 +149,7 @@ from novaplan_drake.types import (
     ObjectFlow,
     Observation,
     ReferenceVideo,
+    fingertip_index,
 )
 
 # The FR3's ready posture (scenario.FR3_Q_READY), the first guess of the
@@ -1639,14 +1642,72 @@ def smooth_poses(X: np.ndarray, frames: np.ndarray,
     return smoothed
 
 
+def hand_depth_scale(track: HandTrack, metric_depth: np.ndarray, frames,
+                     radius: float, min_samples: int = 50):
+    """(scale, samples) making the hand's keypoints meet its own depth.
+
+    For every keypoint of `frames` whose pixel shows the hand (its mask),
+    the ratio (depth there + radius) / keypoint z: the visible skin is a
+    finger radius in front of the keypoint. The median ratio is the scale
+    about the camera's centre that the estimator's relative keypoints
+    miss (a monocular estimate's ambiguity, which leaves every projection
+    unchanged). None when the hand has no mask or too few samples.
+    """
+    if track.hand_mask is None:
+        return None, 0
+    height, width = track.hand_mask.shape[1:]
+    ratios = []
+    for frame in frames:
+        if not track.valid[frame]:
+            continue
+        pixels = np.round(track.keypoints_px[frame]).astype(np.int64)
+        z = track.keypoints_C[frame, :, 2]
+        inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < width)
+                  & (pixels[:, 1] >= 0) & (pixels[:, 1] < height) & (z > 0))
+        index = np.flatnonzero(inside)
+        on_hand = track.hand_mask[frame, pixels[index, 1], pixels[index, 0]]
+        index = index[on_hand]
+        depth = metric_depth[frame, pixels[index, 1], pixels[index, 0]]
+        usable = np.isfinite(depth) & (depth > 0)
+        ratios.extend((depth[usable] + radius) / z[index[usable]])
+    if len(ratios) < min_samples:
+        return None, len(ratios)
+    return float(np.median(ratios)), len(ratios)
+
+
+def _contact_fingertip_hidden(result: HandFlowResult, track: HandTrack,
+                              masks: np.ndarray) -> bool:
+    """Whether the object hides the contact fingertip at the onset anchor.
+
+    The onset anchor puts the fingertip on the object's visible surface at
+    its pixel; when the video shows the object there and not the hand, the
+    fingertip is behind that surface (a push from the far side), and the
+    anchor's depth is the object's thickness off.
+    """
+    contact = result.calibration.onset_contact if (
+        result.calibration is not None) else None
+    if contact is None or track.hand_mask is None:
+        return False
+    frame = contact.frame
+    u, v = np.round(track.keypoints_px[frame, fingertip_index(
+        result.contact_finger)]).astype(np.int64)
+    height, width = masks.shape[1:]
+    if not (0 <= u < width and 0 <= v < height):
+        return False
+    return bool(masks[frame, v, u]) and not bool(track.hand_mask[frame, v, u])
+
+
 def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
-                     backends, config, quality, seconds=None, tracks=None):
+                     backends, config, quality, seconds=None, tracks=None,
+                     metric_depth=None):
     """(HandFlowResult or None, HandTrack or None, reason).
 
     The interaction interval is the object's motion in the 2D tracks when
     there are tracks and hand_interval is "tracks_then_masks" (the
     frames where the hand holds the object and moves it), else the
-    object-mask change (epsilon rule, grounding/hand.py)."""
+    object-mask change (epsilon rule, grounding/hand.py). Where the object
+    hides the contact fingertip at the onset, the fingertip's positions are
+    scaled by the hand's own depth instead (hand_depth_scale)."""
     if backends.hand is None or not config.hand_flow_enabled:
         return None, None, "no hand estimator (hand flow disabled)"
     with _Stopwatch(seconds, "backend_hand"):
@@ -1677,7 +1738,21 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
         projection_radius_px=config.hand_projection_radius_px,
         scale_bounds=(config.hand_scale_min, config.hand_scale_max),
         max_outside_fraction=config.hand_max_outside_fraction)
-    if result.valid and config.hand_smoothing_sigma_frames > 0:
+    quality["hand_scale_source"] = "contact"
+    if (result.valid and metric_depth is not None
+            and _contact_fingertip_hidden(result, track, masks)):
+        scale, samples = hand_depth_scale(track, metric_depth,
+                                          result.frame_indices,
+                                          config.fingertip_radius_m)
+        if scale is not None:
+            X_CH = result.X_CH.copy()
+            X_CH[:, :3, 3] = scale * np.asarray(track.keypoints_C)[
+                result.frame_indices, fingertip_index(result.contact_finger)]
+            result = dc.replace(result, X_CH=X_CH)
+            quality["hand_scale_source"] = "hand_depth"
+            quality["hand_depth_scale"] = scale
+            quality["hand_depth_samples"] = samples
+    if result.valid:
         X_CH = smooth_poses(result.X_CH, result.frame_indices,
                             config.hand_smoothing_sigma_frames)
         result = dc.replace(
@@ -1864,7 +1939,7 @@ def _ground(reference, backends, config, arm_model, result, quality):
                       and reference.mode != GroundingMode.OBJECT_FLOW_ONLY):
         hand, result.hand_track, hand_reason = _hand_flow_stage(
             video, intrinsics, masks, object_depth, reference, backends,
-            config, quality, seconds, tracks)
+            config, quality, seconds, tracks, metric_depth)
         clock = _timed(seconds, "hand_flow", clock)
     result.hand_flow = hand
     hand_valid = hand is not None and hand.valid

@@ -45,11 +45,13 @@ LCM with a hardware scenario):
    collision-free IK solution at the grasp and IK at samples of the whole
    path from it (of the two equivalent half-turn grasps, the one nearer the
    current wrist angle first). The motion is then: transit and approach to
-   the grasp with the gripper at the pre-grasp opening, close (hold
-   `close_dwell` s), follow the flow, open (hold `open_dwell` s), lift
-   `retreat_height` m. In `non_prehensile` hand flow the closed gripper
-   follows the fingertip: the path starts at the first hand pose's contact
-   point (hand_pose_track.npz) with the current TCP orientation. Without an
+   the grasp with the gripper open to the object's width plus
+   `approach_margin` a side (a grasp seen from one view is off by
+   millimetres), close (hold `close_dwell` s), follow the flow, open
+   (hold `open_dwell` s), lift `retreat_height` m. In `non_prehensile`
+   hand flow the closed gripper follows the fingertip: the path starts at
+   the first hand pose's contact point (hand_pose_track.npz) with the
+   current TCP orientation. Without an
    execution_step.json (or a track to use) the path starts at the current
    TCP pose with the gripper unchanged, as interop 2.4 describes.
 6. Execution. The GroundedMotion goes to the diagram's MotionSource
@@ -79,7 +81,13 @@ refuses or that fails midway is answered with status "failed" and the
 observation as it is. Requests already answered (their inbox's READY
 echoes their id), consumed (`observation_consumed`), or superseded (an
 awaiting request with a later `requested_at` exists: NovaPlan waits on one
-request at a time) are skipped with a log line.
+request at a time) are skipped with a log line; `max_request_age`
+makes old awaiting requests (of a planner that has given up) stale.
+
+The motion stack (AddHandoffControlStack) is MotionSource plus what the
+hardware needs: the safety filters, gravity compensated once, position
+mode. Perception, grasp selection and the source's planning run between
+(or inside) diagram steps: on hardware the driver holds the arm meanwhile.
 """
 
 import dataclasses as dc
@@ -94,7 +102,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import (
@@ -184,11 +191,12 @@ class MalformedRequest(HandoffError):
     they are usable, so that it can still be answered."""
 
     def __init__(self, message, request_id=None, observation_id=None,
-                 inbox=None):
+                 inbox=None, status=None):
         super().__init__(message)
         self.request_id = request_id
         self.observation_id = observation_id
         self.inbox = inbox
+        self.status = status
 
 
 class TransformsNotReady(HandoffError):
@@ -269,9 +277,12 @@ def parse_observation_request(path, observation_root=None
     else:
         inbox = None
 
+    status = data.get("status")
+
     def malformed(message):
         return MalformedRequest(f"{path}: {message}", request_id=request_id,
-                                observation_id=observation_id, inbox=inbox)
+                                observation_id=observation_id, inbox=inbox,
+                                status=status)
 
     if inbox is None:
         raise malformed("write_bundle_to is missing and no observation "
@@ -280,7 +291,6 @@ def parse_observation_request(path, observation_root=None
     if path.name != expected:
         raise malformed(f"observation_id {observation_id!r} belongs in a "
                         f"file named {expected}, not {path.name}")
-    status = data.get("status")
     if not isinstance(status, str):
         raise malformed(f"status must be a string, got {status!r}")
     step = data.get("step")
@@ -509,16 +519,28 @@ class HandoffConfig:
     mask_erosion_px: int = 2
     # Stride of the scene cloud's pixels (the grasp's collision check).
     scene_stride: int = 2
+    # The gripper approaches with at least this much free space on each
+    # side of the object (more than the proposer's pre-grasp margin, within
+    # the stroke): a grasp estimated from one view is off by millimetres,
+    # and a pad that lands on the object's edge pushes it away. Closing
+    # then centres the object between the pads, m.
+    approach_margin: float = 0.012
+    max_opening: float = 0.085
 
     def validate(self) -> None:
         if self.on_error not in ("answer", "skip"):
             raise ValueError(f"HandoffConfig.on_error must be 'answer' or "
                              f"'skip', got {self.on_error!r}")
         for name in ("poll_seconds", "fps", "max_tcp_speed",
-                     "max_tcp_rotational_speed", "retreat_speed"):
+                     "max_tcp_rotational_speed", "retreat_speed",
+                     "open_dwell"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"HandoffConfig.{name} must be positive, "
                                  f"got {getattr(self, name)}")
+        if not self.close_dwell >= 0.2:
+            # The gripper is told to close 0.1 s into the hold.
+            raise ValueError(f"HandoffConfig.close_dwell must be at least "
+                             f"0.2 s, got {self.close_dwell}")
 
 
 def _as_rigid_transform(matrix: np.ndarray) -> RigidTransform:
@@ -773,6 +795,9 @@ class ExecutionOutcome:
     X_WE_after: RigidTransform  # measured TCP after it (and the settling)
     sim_seconds: float
     wall_seconds: float
+    # Measured samples while it ran: (time from the start, phase, gripper
+    # opening, TCP position), one per chunk.
+    trace: tuple = ()
 
 
 class HandoffStation:
@@ -782,11 +807,21 @@ class HandoffStation:
     hardware station, runs in real time and initializes from the measured
     state (InitializeWithMeasuredState). Everything here reads the
     station's exported ports only (measured state, images, camera pose).
+
+    For loopback tests in the style of Drake's hardware_sim, `lcm` (e.g.
+    DrakeLcm("memq://")) replaces the hardware scenario's buses and is
+    pumped by this diagram, and `simulated_hardware=True` adds the
+    simulated FR3, gripper and camera that speak the same LCM messages
+    (simulated_hardware.MakeSimulatedHardware, the subsystem
+    "simulated_hardware", ground truth for tests only); the diagram then
+    runs as fast as it can unless `realtime_rate` says otherwise.
     """
 
     def __init__(self, scenario: Scenario, *, camera_name: str | None = None,
                  motion_config: MotionSourceConfig | None = None,
-                 meshcat=None, status_timeout: float = 10.0):
+                 meshcat=None, status_timeout: float = 10.0, lcm=None,
+                 simulated_hardware: bool = False,
+                 realtime_rate: float | None = None):
         # Imported here: the station modules pull in rendering and LCM.
         from novaplan_drake.hardware_station import (
             InitializeWithMeasuredState,
@@ -811,8 +846,31 @@ class HandoffStation:
         motion_config = motion_config or MotionSourceConfig(
             retreat_height=0.0)
         builder = DiagramBuilder()
-        self.station = builder.AddNamedSystem("station",
-                                              MakeStation(scenario, meshcat))
+        self.simulated_hardware = None
+        if lcm is not None:
+            from pydrake.systems.lcm import LcmInterfaceSystem
+
+            from novaplan_drake.hardware_station import MakeHardwareStation
+            if not self.is_hardware:
+                raise HandoffError("an lcm interface is for hardware "
+                                   "scenarios only")
+            builder.AddNamedSystem("lcm_interface", LcmInterfaceSystem(lcm))
+            station = MakeHardwareStation(scenario, meshcat, lcm=lcm)
+            if simulated_hardware:
+                from novaplan_drake.simulated_hardware import (
+                    MakeSimulatedHardware,
+                )
+                # The stamp tolerance is loose: faster than real time, the
+                # wall clock runs ahead of the diagram between two steps.
+                self.simulated_hardware = builder.AddNamedSystem(
+                    "simulated_hardware", MakeSimulatedHardware(
+                        scenario, lcm, stamp_tolerance=2.0))
+        else:
+            if simulated_hardware:
+                raise HandoffError("simulated_hardware needs an lcm "
+                                   "interface to talk over")
+            station = MakeStation(scenario, meshcat)
+        self.station = builder.AddNamedSystem("station", station)
         model = MakeArmControlModel(scenario, self.station)
         self.stack = AddHandoffControlStack(builder, self.station, scenario,
                                             model, motion_config)
@@ -827,9 +885,11 @@ class HandoffStation:
         self.diagram.set_name("novaplan_handoff")
         self.simulator = Simulator(self.diagram)
         ApplySimulatorConfig(scenario.simulator_config, self.simulator)
-        self.simulator.set_target_realtime_rate(
-            1.0 if self.is_hardware
-            else scenario.simulator_config.target_realtime_rate)
+        if realtime_rate is None:
+            realtime_rate = (
+                1.0 if self.is_hardware and not simulated_hardware
+                else scenario.simulator_config.target_realtime_rate)
+        self.simulator.set_target_realtime_rate(realtime_rate)
         self.context = self.simulator.get_mutable_context()
         self.diagram.GetInputPort("grounded_motion").FixValue(
             self.context, GroundedMotion.empty())
@@ -838,6 +898,10 @@ class HandoffStation:
         self._station_context = self.station.GetMyContextFromRoot(
             self.context)
         self._source_context = source.GetMyContextFromRoot(self.context)
+        if self.simulated_hardware is not None:
+            # Its first status, so that initialization finds one.
+            self.simulated_hardware.ForcedPublish(
+                self.simulated_hardware.GetMyContextFromRoot(self.context))
         InitializeWithMeasuredState(self.simulator, self.station,
                                     timeout=status_timeout)
         self._next_motion_id = 1
@@ -914,12 +978,15 @@ class HandoffStation:
         duration = float(motion.times[-1] - motion.times[0]) if (
             motion.valid and motion.times.size) else 0.0
         deadline = start + duration + timeout_margin
-        report = source.GetOutputPort("motion_report").Eval(
-            self._source_context)
+        trace = []
         while True:
             self.advance(chunk)
             report = source.GetOutputPort("motion_report").Eval(
                 self._source_context)
+            trace.append((round(self.now() - start, 3), report.phase,
+                          round(self.measured_gripper_opening(), 5),
+                          np.round(self.measured_tcp_pose().translation(),
+                                   5).tolist()))
             if report.motion_id == motion.id and report.status in (
                     MotionStatus.DONE, MotionStatus.FAILED):
                 break
@@ -937,7 +1004,8 @@ class HandoffStation:
             status=MotionStatus(status), reason=reason, report=report,
             X_WE_before=X_WE_before, X_WE_after=self.measured_tcp_pose(),
             sim_seconds=self.now() - start,
-            wall_seconds=time.perf_counter() - wall_start)
+            wall_seconds=time.perf_counter() - wall_start,
+            trace=tuple(trace))
 
     # ----- grasping -----
 
@@ -1000,8 +1068,10 @@ class HandoffStation:
         rejected = []
         flip = RigidTransform(RotationMatrix.MakeZRotation(np.pi))
         for index, candidate in enumerate(candidates):
-            opening = float(candidate.metadata.get(
-                "pregrasp_opening", candidate.opening or 0.085))
+            width = float(candidate.opening or 0.0)
+            opening = min(config.max_opening, max(
+                float(candidate.metadata.get("pregrasp_opening", width)),
+                width + 2.0 * config.approach_margin))
             variants = [candidate.X_OG, candidate.X_OG @ flip]
             # The symmetric twin nearer the current wrist angle first.
             variants.sort(key=lambda X_WG: pose_error(X_WE_now, X_WG)[1])
@@ -1010,8 +1080,7 @@ class HandoffStation:
                                                 opening, config)
                 if not reason:
                     return GraspChoice(
-                        X_WG=X_WG, pregrasp_opening=opening,
-                        width=float(candidate.opening or 0.0),
+                        X_WG=X_WG, pregrasp_opening=opening, width=width,
                         score=float(candidate.score),
                         candidate_index=index,
                         num_candidates=len(candidates),
@@ -1348,6 +1417,12 @@ class ObservationHandoff:
         key = (state_key[0], error.request_id)
         if key in self._done:
             return
+        if error.status not in (AWAITING_STATUS, None):
+            # Not (or no longer) waiting for an answer.
+            self._log_once(("malformed",) + state_key, logging.WARNING,
+                           "ignoring a malformed request with status %r: "
+                           "%s", error.status, error)
+            return
         ready = read_ready_marker(error.inbox)
         if ready is not None and ready.get("request_id") == error.request_id:
             self._done.add(key)
@@ -1556,7 +1631,10 @@ class ObservationHandoff:
             "X_WE_before": _pose_dict(outcome.X_WE_before),
             "X_WE_after": _pose_dict(outcome.X_WE_after),
             "diagram_seconds": outcome.sim_seconds,
-            "wall_seconds": outcome.wall_seconds}
+            "wall_seconds": outcome.wall_seconds,
+            "trace": [{"time": t, "phase": phase, "gripper_opening": opening,
+                       "p_WE": p_WE}
+                      for t, phase, opening, p_WE in outcome.trace]}
         observation = robot.observe()
         return self._answer(request.observation_id, request.request_id,
                             request.write_bundle_to, key, status,
@@ -1599,16 +1677,24 @@ def _default_scenario_name(filename: str) -> str | None:
 
 def run_handoff_command(args) -> int:
     """The body of `novaplan handoff` (arguments: see cli.py)."""
+    import sys
+
     from novaplan_drake.scenario import load_scenario
     scenario_name = args.scenario_name or _default_scenario_name(
         args.scenario)
     scenario = load_scenario(filename=args.scenario,
                              scenario_name=scenario_name,
                              scenario_text=args.scenario_text)
-    config = HandoffConfig(poll_seconds=args.poll_seconds, fps=args.fps,
-                           on_error=args.on_error,
-                           max_request_age=args.max_request_age)
-    robot = HandoffStation(scenario, camera_name=args.camera)
+    try:
+        config = HandoffConfig(poll_seconds=args.poll_seconds, fps=args.fps,
+                               on_error=args.on_error,
+                               max_request_age=args.max_request_age)
+        config.validate()
+        # RuntimeError: no robot status within the timeout (hardware).
+        robot = HandoffStation(scenario, camera_name=args.camera)
+    except (HandoffError, ValueError, RuntimeError) as error:
+        print(f"novaplan handoff: error: {error}", file=sys.stderr)
+        return 2
     handoff = ObservationHandoff(args.run_dir, robot,
                                  observation_dir=args.observation_dir,
                                  sample_root=args.sample_root, config=config)
@@ -1620,9 +1706,13 @@ def run_handoff_command(args) -> int:
         "mode": "hardware" if robot.is_hardware else "simulation",
         "novaplan_arguments": handoff.novaplan_arguments()},
         sort_keys=True), flush=True)
-    handoff.serve(max_requests=args.max_requests,
-                  exit_after_idle=args.exit_after_idle,
-                  on_result=lambda result: print(
-                      json.dumps(result.to_dict(), sort_keys=True),
-                      flush=True))
+    try:
+        handoff.serve(max_requests=args.max_requests,
+                      exit_after_idle=args.exit_after_idle,
+                      on_result=lambda result: print(
+                          json.dumps(result.to_dict(), sort_keys=True),
+                          flush=True))
+    except KeyboardInterrupt:
+        # Ctrl-C is how a session ends; the arm holds its last command.
+        print("novaplan handoff: stopped", file=sys.stderr)
     return 0

@@ -7,6 +7,7 @@ depth. The real Lucas-Kanade tracker runs on its pixels; depth, masks and
 grasps come from fakes with known answers.
 """
 
+import dataclasses
 import json
 import math
 
@@ -24,7 +25,8 @@ from novaplan_drake.flow_grounding import (
     FlowGrounding, FlowGroundingConfig, GraspChoice, GroundingBackends,
     check_pose_sequence, count_points_in_gripper, grasp_carry_path,
     ground_reference_video, grounded_motion_from_relative_ee_transforms,
-    grounded_motion_to_relative_ee_transforms, motion_interval_from_tracks,
+    grounded_motion_to_relative_ee_transforms, hand_depth_scale,
+    motion_interval_from_tracks,
     object_motions_to_relative_transforms, push_path,
     relative_transforms_to_object_motions, run_grounding,
     smooth_depth_in_masks, smooth_poses)
@@ -34,7 +36,7 @@ from novaplan_drake.grounding.transforms import (
     load_relative_ee_transforms, save_relative_ee_transforms)
 from novaplan_drake.types import (
     Action, CameraIntrinsics, GeneratedVideo, GroundedMotion, GroundingMode,
-    MotionSourceKind, Observation, ReferenceVideo)
+    HandTrack, MotionSourceKind, Observation, ReferenceVideo)
 
 # ---------------------------------------------------------------------------
 # The synthetic scene.
@@ -677,3 +679,26 @@ def test_push_points_the_closed_gripper_along_the_push():
     # The pre-contact pose is behind and above the first contact.
     assert X_WE[0].translation()[0] < X_WE[first].translation()[0]
     assert X_WE[0].translation()[2] > X_WE[first].translation()[2]
+
+
+def test_hand_depth_scale_recovers_the_relative_scale():
+    """Keypoints at half scale meet the hand's depth at a scale of 2."""
+    rng = np.random.default_rng(3)
+    p_C = np.stack([rng.uniform(-0.05, 0.05, (4, 21)),
+                    rng.uniform(-0.05, 0.05, (4, 21)),
+                    rng.uniform(0.55, 0.65, (4, 21))], axis=2)
+    pixels = p_C[..., :2] / p_C[..., 2:] * 600.0 + [79.5, 59.5]
+    depth = np.full((4, HEIGHT, WIDTH), np.nan, np.float32)
+    mask = np.zeros((4, HEIGHT, WIDTH), bool)
+    for frame in range(4):
+        u, v = np.round(pixels[frame]).astype(int).T
+        depth[frame, v, u] = p_C[frame, :, 2] - 0.01  # the skin
+        mask[frame, v, u] = True
+    track = HandTrack(keypoints_C=0.5 * p_C, keypoints_px=pixels,
+                      valid=np.ones(4, bool), hand_mask=mask)
+    scale, samples = hand_depth_scale(track, depth, range(4), 0.01,
+                                      min_samples=20)
+    assert samples >= 60
+    assert scale == pytest.approx(2.0, rel=1e-6)
+    without_mask = dataclasses.replace(track, hand_mask=None)
+    assert hand_depth_scale(without_mask, depth, range(4), 0.01) == (None, 0)

@@ -9,7 +9,6 @@ fake robot; the simulation test runs the handoff in a thread against the
 PickPlace station and checks the motion with ground truth.
 """
 
-import hashlib
 import json
 import tempfile
 import threading
@@ -83,7 +82,7 @@ class NovaPlanSide:
                    selected_flow="hand", track_object="",
                    grounding_mode="non_prehensile", sha256=None,
                    folder_name="execution_step", request_id=None,
-                   transforms_path=None):
+                   transforms_path=None, hand_poses=None):
         """execution_step/ files, then the request; returns the request."""
         observation_id = observation_id or f"step_{step:03d}"
         step_dir = self.run_dir / f"step_{step:03d}"
@@ -105,6 +104,11 @@ class NovaPlanSide:
                              "grounding_mode": grounding_mode,
                              "coordinate_frame": "metric_camera",
                              "translation_units": "meters"}}
+            if hand_poses is not None:
+                track = execution_dir / "hand_pose_track.npz"
+                np.savez(track, hand_poses=hand_poses,
+                         frame_indices=frame_indices)
+                summary["artifact_paths"] = {"hand_poses_input": str(track)}
             (execution_dir / "execution_step.json").write_text(
                 json.dumps(summary, indent=2))
         request = {
@@ -329,6 +333,29 @@ class TestProtocolWithFakeRobot(unittest.TestCase):
         self.handoff.poll_once()
         self.assertEqual(len(self.robot.motions), 1)
 
+    def test_non_prehensile_hand_flow_starts_at_the_contact(self):
+        """The closed gripper starts at the first fingertip pose."""
+        deltas = translation_deltas([0.03, 0.0, 0.0], X_WC_FAKE)
+        hand_poses = np.empty_like(deltas)
+        hand_poses[0] = np.eye(4)
+        hand_poses[0][:3, 3] = [0.05, -0.02, 0.8]  # in C
+        for k in range(1, len(deltas)):
+            hand_poses[k] = deltas[k] @ hand_poses[k - 1]
+        request = self.novaplan.write_step(
+            1, deltas, selected_flow="hand",
+            grounding_mode="non_prehensile", hand_poses=hand_poses)
+        self.handoff.poll_once()
+        self.assertEqual(self.novaplan.wait_ready(request, 1.0)["status"],
+                         EXECUTED)
+        (motion,) = self.robot.motions
+        np.testing.assert_allclose(
+            motion.X_WE[0].translation(),
+            X_WC_FAKE.multiply(hand_poses[0][:3, 3]), atol=1e-9)
+        np.testing.assert_allclose(
+            motion.X_WE[-1].translation() - motion.X_WE[0].translation(),
+            [0.03, 0.0, 0.0], atol=1e-9)
+        self.assertEqual(motion.gripper.opening_at(0.0), 0.0)  # closed
+
     def test_bad_sha_is_answered_without_moving(self):
         request = self.novaplan.write_step(
             1, translation_deltas([0, 0.05, 0], X_WC_FAKE),
@@ -397,69 +424,88 @@ class TestProtocolWithFakeRobot(unittest.TestCase):
         self.assertEqual(self.robot.motions, [])
 
 
+def serve_while(handoff, novaplan_script, on_result):
+    """Runs the handoff here until `novaplan_script(answers)` (NovaPlan's
+    side, in a second thread) returns; returns its answers."""
+    answers, stop = [], threading.Event()
+
+    def play():
+        try:
+            novaplan_script(answers)
+        except Exception as error:  # reported below
+            answers.append(error)
+        finally:
+            stop.set()
+    novaplan = threading.Thread(target=play, daemon=True)
+    novaplan.start()
+    handoff.serve(stop_event=stop, on_result=on_result)
+    novaplan.join(timeout=5)
+    for answer in answers:
+        if isinstance(answer, Exception):
+            raise answer
+    return answers
+
+
 class TestHandoffInSimulation(unittest.TestCase):
-    """NovaPlan's side against the simulated PickPlace station."""
+    """NovaPlan's side against the simulated PickPlace station.
 
-    @classmethod
-    def setUpClass(cls):
-        cls.folder = tempfile.TemporaryDirectory()
-        root = Path(cls.folder.name)
-        cls.run_dir = root / "run"
-        cls.observation_dir = root / "observations"
-        cls.stop = threading.Event()
-        cls.built = threading.Event()
-        cls.errors = []
-        # The handoff runs in its own thread, as it would in its own
-        # process; the station is built there because VTK's rendering
-        # context belongs to the thread that made it.
-        cls.thread = threading.Thread(target=cls.serve, daemon=True)
-        cls.thread.start()
-        cls.built.wait(timeout=60)
-        if cls.errors:
-            raise cls.errors[0]
+    The handoff runs in this (the main) thread, as in its own process;
+    NovaPlan's side runs in a second thread that only reads and writes
+    files, as NovaPlan would. Ground truth is sampled by the handoff's
+    result callback, between requests, for the test's verdict only (the
+    handoff never reads the plant).
+    """
 
-    @classmethod
-    def serve(cls):
+    def setUp(self):
         from novaplan_drake.handoff import HandoffStation
         from novaplan_drake.scenario import load_scenario
-        try:
-            # The PickPlace scene (red and blue blocks), its camera at
-            # 640x360.
-            scenario = load_scenario(scenario_name="PickPlace")
-            cls.robot = HandoffStation(scenario)
-            cls.handoff = ObservationHandoff(
-                cls.run_dir, cls.robot, observation_dir=cls.observation_dir,
-                config=HandoffConfig(poll_seconds=0.05))
-            cls.handoff.serve_initial_observation()
-            cls.built.set()
-            cls.handoff.serve(stop_event=cls.stop)
-        except Exception as error:  # reported by the test
-            cls.errors.append(error)
-            cls.built.set()
-            raise
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.stop.set()
-        cls.thread.join(timeout=10)
-        cls.folder.cleanup()
+        self.folder = tempfile.TemporaryDirectory()
+        self.addCleanup(self.folder.cleanup)
+        root = Path(self.folder.name)
+        self.run_dir = root / "run"
+        self.observation_dir = root / "observations"
+        # The PickPlace scene (red and blue blocks), its camera at 640x360.
+        self.robot = HandoffStation(load_scenario(scenario_name="PickPlace"))
+        self.handoff = ObservationHandoff(
+            self.run_dir, self.robot, observation_dir=self.observation_dir,
+            config=HandoffConfig(poll_seconds=0.05))
 
     def ground_truth(self):
-        """X_WE of the TCP and the red block's pose (the test's verdict
-        only: the handoff never reads the plant)."""
+        """X_WE of the TCP and the red block's pose X_WO."""
         from novaplan_drake.station import station_plant
         plant = station_plant(self.robot.station)
         context = plant.GetMyContextFromRoot(self.robot.context)
         tcp = plant.GetFrameByName(
             "robotiq_tcp", plant.GetModelInstanceByName("robotiq_2f85"))
-        X_WE = tcp.CalcPoseInWorld(context)
-        X_WO = plant.EvalBodyPoseInWorld(context,
-                                         plant.GetBodyByName("block_red"))
-        return X_WE, X_WO
+        return (tcp.CalcPoseInWorld(context),
+                plant.EvalBodyPoseInWorld(context,
+                                          plant.GetBodyByName("block_red")))
+
+    def play_novaplan(self, X_WC, answers):
+        """NovaPlan's side: two requests, one after the other's READY."""
+        novaplan = NovaPlanSide(self.run_dir, self.observation_dir)
+        # Step 1: hand flow, a 5 cm translation of the end effector
+        # along world y, written in the camera frame as NovaPlan does.
+        request = novaplan.write_step(
+            1, translation_deltas([0.0, 0.05, 0.0], X_WC),
+            selected_flow="hand", grounding_mode="non_prehensile")
+        answers.append((request, novaplan.wait_ready(request, 60)))
+        # Recovery attempt 1: object flow of the red block, slid 6 cm
+        # toward the robot (world -x): grasp, carry, release. (Not
+        # lifted: the simulated pads are point contacts, which hold no
+        # torque about the closing axis, so a block gripped millimetres
+        # off its centre swings in the grip when lifted.)
+        request = novaplan.write_step(
+            1, path_deltas([[0, 0, 0], [-0.06, 0, 0]], X_WC,
+                           frames_per_leg=16),
+            observation_id="step_001_recovery_001",
+            selected_flow="object", track_object="red block",
+            folder_name="recovery/attempt_001/candidate_000_grounding")
+        answers.append((request, novaplan.wait_ready(request, 90)))
 
     def test_novaplan_side_of_the_contract(self):
-        novaplan = NovaPlanSide(self.run_dir, self.observation_dir)
-        X_WE_start, X_WO_start = self.ground_truth()
+        truth = [self.ground_truth()]
+        self.handoff.serve_initial_observation()
         # The initial sample (interop 1.5), before any request.
         start = self.run_dir / "handoff_sample/step_001/start.png"
         rgb = np.asarray(Image.open(start).convert("RGB"))
@@ -467,25 +513,22 @@ class TestHandoffInSimulation(unittest.TestCase):
         depth_units = np.asarray(Image.open(start.parent
                                             / "start_depth.png"))
         self.assertEqual(depth_units.dtype, np.uint16)
-        X_WC = self.robot.station.GetOutputPort(
-            "scene_camera.body_pose_in_world").Eval(
-                self.robot.station.GetMyContextFromRoot(self.robot.context))
+        X_WC = self.robot.observe().X_WC
+        answers = serve_while(
+            self.handoff, lambda answers: self.play_novaplan(X_WC, answers),
+            on_result=lambda result: truth.append(self.ground_truth()))
+        self.assertEqual(len(answers), 2)
+        self.assertEqual(len(truth), 3)
 
-        # Step 1: hand flow, a 5 cm translation of the end effector along
-        # world y, written in the camera frame as NovaPlan does.
-        motion_W = np.array([0.0, 0.05, 0.0])
-        request = novaplan.write_step(
-            1, translation_deltas(motion_W, X_WC),
-            selected_flow="hand", grounding_mode="non_prehensile")
-        ready = novaplan.wait_ready(request, timeout=60)
-        self.assertEqual(self.errors, [])
+        # Step 1: READY echoes the request, the four files are NovaPlan's
+        # formats, and the end effector moved by the requested motion.
+        (request, ready), (recovery, recovery_ready) = answers
         self.assertEqual(ready["request_id"], request["request_id"])
         self.assertEqual(ready["status"], EXECUTED, ready["reason"])
-        inbox = self.observation_dir / "step_001"
-        read_bundle(self, inbox, (360, 640))
-        X_WE_end, _ = self.ground_truth()
+        read_bundle(self, self.observation_dir / "step_001", (360, 640))
+        (X_WE_start, X_WO_start), (X_WE_end, _), (_, X_WO_end) = truth
         error = np.linalg.norm(X_WE_end.translation()
-                               - X_WE_start.translation() - motion_W)
+                               - X_WE_start.translation() - [0, 0.05, 0])
         print(f"\nhandoff: 5 cm end-effector motion, error "
               f"{error * 1000:.2f} mm")
         self.assertLess(error, 0.005)
@@ -493,28 +536,90 @@ class TestHandoffInSimulation(unittest.TestCase):
             X_WE_end.rotation()).ToAngleAxis().angle()
         self.assertLess(rotation, np.deg2rad(1.0))
 
-        # Recovery attempt 1: object flow of the red block, carried 6 cm
-        # along world y (up 3 cm, across, down): grasp, carry, release.
-        carry = [[0, 0, 0], [0, 0, 0.03], [0, 0.06, 0.03], [0, 0.06, 0.0]]
-        request = novaplan.write_step(
-            1, path_deltas(carry, X_WC, frames_per_leg=6),
-            observation_id="step_001_recovery_001", selected_flow="object",
-            track_object="red block",
-            folder_name="recovery/attempt_001/candidate_000_grounding")
-        ready = novaplan.wait_ready(request, timeout=90)
-        self.assertEqual(self.errors, [])
-        self.assertEqual(ready["request_id"], request["request_id"])
-        self.assertEqual(ready["status"], EXECUTED, ready["reason"])
+        # The recovery request: grasped, carried, released.
+        self.assertEqual(recovery_ready["request_id"],
+                         recovery["request_id"])
+        self.assertEqual(recovery_ready["status"], EXECUTED,
+                         recovery_ready["reason"])
         inbox = self.observation_dir / "step_001_recovery_001"
         read_bundle(self, inbox, (360, 640))
         report = json.loads((inbox / "handoff_report.json").read_text())
         self.assertIn("grasp", report)
-        _, X_WO_end = self.ground_truth()
+        # The measured gripper closed on the block (about its 50.8 mm
+        # width, not on nothing) while following the flow.
+        openings = [sample["gripper_opening"]
+                    for sample in report["execution"]["trace"]
+                    if sample["phase"] == "track"]
+        held = [o for o in openings if 0.045 < o < 0.053]
+        self.assertGreater(len(held), len(openings) // 2, openings)
         block_motion = X_WO_end.translation() - X_WO_start.translation()
         print(f"handoff: red block moved {np.round(block_motion, 4)} m "
-              f"(asked [0, 0.06, 0])")
-        np.testing.assert_allclose(block_motion, [0.0, 0.06, 0.0],
-                                   atol=0.01)
+              f"(asked [-0.06, 0, 0])")
+        # The block follows the pads, not the TCP: where the grasp sits
+        # off the block's centre (millimetres, from one noisy view, and a
+        # tilted approach), closing shifts the block by that offset.
+        np.testing.assert_allclose(block_motion, [-0.06, 0.0, 0.0],
+                                   atol=0.012)
+
+
+class TestHandoffOverLcmLoopback(unittest.TestCase):
+    """The handoff with the hardware scenario: the hardware station over
+    memq:// against a simulated FR3, gripper and camera that speak the
+    driver's LCM messages (Drake's hardware_sim style; never a network
+    address). The handoff initializes from the measured state."""
+
+    def test_request_executes_through_the_hardware_station(self):
+        from pydrake.lcm import DrakeLcm, DrakeLcmParams
+
+        from novaplan_drake.handoff import HandoffStation
+        from novaplan_drake.scenario import load_scenario
+        from novaplan_drake.station import station_plant
+        scenario = load_scenario(filename="hardware.yaml",
+                                 scenario_name="FR3Hardware")
+        scenario.lcm_buses = {"default": DrakeLcmParams(lcm_url="memq://")}
+        interface = scenario.hardware_interface
+        interface.arm.status_wait_timeout = 0.0
+        interface.gripper.status_wait_timeout = 0.0
+        for camera in interface.cameras.values():
+            camera.wait_timeout = 0.0
+        camera = scenario.cameras["scene_camera"].camera
+        camera.width, camera.height = 320, 180  # cheaper frames over LCM
+        robot = HandoffStation(scenario, lcm=DrakeLcm("memq://"),
+                               simulated_hardware=True)
+        self.assertTrue(robot.is_hardware)
+        folder = tempfile.TemporaryDirectory()
+        self.addCleanup(folder.cleanup)
+        run_dir = Path(folder.name) / "run"
+        handoff = ObservationHandoff(run_dir, robot, config=HandoffConfig(
+            poll_seconds=0.02))
+        truth_plant = station_plant(
+            robot.simulated_hardware.GetSubsystemByName("station"))
+        tcp = truth_plant.GetFrameByName("robotiq_tcp")
+
+        def true_tcp():
+            return tcp.CalcPoseInWorld(truth_plant.GetMyContextFromRoot(
+                robot.context)).translation()
+        truth = [true_tcp()]
+        handoff.serve_initial_observation()
+        X_WC = robot.observe().X_WC  # the scenario's hand-eye calibration
+        novaplan = NovaPlanSide(run_dir,
+                                run_dir / "external_observations")
+
+        def script(answers):
+            request = novaplan.write_step(
+                1, translation_deltas([0.0, -0.03, 0.0], X_WC, count=5))
+            answers.append((request, novaplan.wait_ready(request, 60)))
+        ((request, ready),) = serve_while(
+            handoff, script, on_result=lambda r: truth.append(true_tcp()))
+        self.assertEqual(ready["request_id"], request["request_id"])
+        self.assertEqual(ready["status"], EXECUTED, ready["reason"])
+        self.assertIn("hardware", ready["provenance"])
+        read_bundle(self, run_dir / "external_observations/step_001",
+                    (180, 320))
+        error = np.linalg.norm(truth[1] - truth[0] - [0.0, -0.03, 0.0])
+        print(f"\nhandoff over LCM: 3 cm motion, error "
+              f"{error * 1000:.2f} mm")
+        self.assertLess(error, 0.005)
 
 
 if __name__ == "__main__":
