@@ -283,6 +283,15 @@ def beam_search(vlm, video, goal: str, observation: Observation, *,
     return list(best.actions)
 
 
+def _total_seconds(value) -> float:
+    if isinstance(value, dict):
+        return float(sum(_total_seconds(v) for v in value.values()))
+    try:
+        return float(value or 0.0)
+    except (TypeError, ValueError):
+        return 0.0
+
+
 def _action_key(action: Action | None):
     if action is None:
         return None
@@ -620,11 +629,13 @@ class NovaPlanPlanner(LeafSystem):
 
     def _ground(self, state, context, now) -> bool:
         config = self._config
-        start = time.perf_counter()
         motion = self._grounded.Eval(context)
-        _add_time(state.timings, "grounding", start)
         if motion.id != state.reference.id:
             return True  # the grounding has not seen this reference yet
+        # The grounding may have run inside another system's event (the
+        # motion source reads the same port); it reports its own time.
+        state.timings["grounding"] = state.timings.get(
+            "grounding", 0.0) + _total_seconds(motion.quality.get("seconds"))
         self._recorder.write_grounded_motion(state.step, motion,
                                              state.reference.observation.X_WC)
         if motion.valid:
