@@ -96,6 +96,28 @@ class TrackingState:
     peak_pose_error: float = 0.0
 
 
+def commanded_state(tracking: "TrackingState", time: float, period: float):
+    """(q, v, a) of the command at `time` between IK steps.
+
+    Over one period after each step the commanded velocity ramps from the
+    previous step's value to the new one (and the position follows it), so
+    the controller sees a continuous velocity and a bounded acceleration
+    instead of a staircase; its torque then changes smoothly (the FR3's
+    torque-rate limit is 1000 N m/s). After the period it moves on at the
+    new velocity.
+    """
+    dt = max(time - tracking.sample_time, 0.0)
+    tau = min(dt, period)
+    v_previous = (tracking.v_previous if tracking.v_previous.size
+                  else tracking.v)
+    acceleration = (tracking.v - v_previous) / period
+    q = (tracking.q + v_previous * tau + 0.5 * acceleration * tau ** 2
+         + tracking.v * (dt - tau))
+    v = v_previous + acceleration * tau
+    a = acceleration if dt < period else np.zeros_like(acceleration)
+    return q, v, a
+
+
 def interpolate_pose(trajectory: PoseTrajectory, time: float):
     """X_WE at `time` (clamped): linear in translation, slerp in rotation."""
     times = trajectory.times
@@ -416,24 +438,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
     def _tracking(self, context) -> TrackingState:
         return context.get_abstract_state(self._state_index).get_value()
 
-    # Between IK steps the commanded velocity ramps from the last step's
-    # value to the new one over one period (and the position follows it),
-    # so the controller sees a continuous velocity and a bounded
-    # acceleration instead of a staircase: its torque then changes smoothly
-    # (FR3's torque-rate limit is 1000 N m/s).
-
-    def _ramp(self, tracking: TrackingState, time: float):
-        """(tau, dt): time into the ramp (<= period) and since the sample."""
-        dt = max(time - tracking.sample_time, 0.0)
-        return min(dt, self._config.period), dt
-
     def _commanded_position(self, tracking: TrackingState, time: float):
-        tau, dt = self._ramp(tracking, time)
-        v_previous = (tracking.v_previous if tracking.v_previous.size
-                      else tracking.v)
-        acceleration = (tracking.v - v_previous) / self._config.period
-        return (tracking.q + v_previous * tau + 0.5 * acceleration * tau ** 2
-                + tracking.v * (dt - tau))
+        return commanded_state(tracking, time, self._config.period)[0]
 
     def _calc_q_desired(self, context, output):
         tracking = self._tracking(context)
@@ -449,23 +455,16 @@ class DifferentialIkTrajectorySource(LeafSystem):
         if tracking.v.size == 0:
             output.SetFromVector(np.zeros(self._num_joints))
             return
-        v_previous = (tracking.v_previous if tracking.v_previous.size
-                      else tracking.v)
-        tau, _ = self._ramp(tracking, context.get_time())
-        output.SetFromVector(v_previous + (tracking.v - v_previous) * tau
-                             / self._config.period)
+        output.SetFromVector(commanded_state(
+            tracking, context.get_time(), self._config.period)[1])
 
     def _calc_a_desired(self, context, output):
         tracking = self._tracking(context)
-        if tracking.v.size == 0 or tracking.v_previous.size == 0:
+        if tracking.v.size == 0:
             output.SetFromVector(np.zeros(self._num_joints))
             return
-        tau, _ = self._ramp(tracking, context.get_time())
-        if tau >= self._config.period:
-            output.SetFromVector(np.zeros(self._num_joints))
-            return
-        output.SetFromVector((tracking.v - tracking.v_previous)
-                             / self._config.period)
+        output.SetFromVector(commanded_state(
+            tracking, context.get_time(), self._config.period)[2])
 
     def _calc_gripper_opening(self, context, output):
         output.SetAtIndex(0, self._tracking(context).gripper_opening)

@@ -48,6 +48,7 @@ from novaplan_drake.diff_ik_source import (
     StepCommand,
     TrackingState,
     check_trajectory_speeds,
+    commanded_state,
     pose_error,
     solve_pose_ik,
 )
@@ -735,10 +736,9 @@ class MotionSource(LeafSystem):
                 :self._num_joints])
             return
         # As the differential-IK source does: between updates the command
-        # moves on at the step's velocity.
-        dt = min(max(context.get_time() - tracking.sample_time, 0.0),
-                 self._period)
-        output.SetFromVector(tracking.q + tracking.v * dt)
+        # ramps to the step's velocity.
+        output.SetFromVector(commanded_state(tracking, context.get_time(),
+                                             self._period)[0])
 
     def _calc_v_desired(self, context, output):
         state = self._state(context)
@@ -746,8 +746,12 @@ class MotionSource(LeafSystem):
             output.SetFromVector(state.transit.trajectory.velocity(
                 context.get_time() - state.phase_start_time))
             return
-        v = state.tracking.v
-        output.SetFromVector(v if v.size else np.zeros(self._num_joints))
+        tracking = state.tracking
+        if tracking.v.size == 0:
+            output.SetFromVector(np.zeros(self._num_joints))
+            return
+        output.SetFromVector(commanded_state(tracking, context.get_time(),
+                                             self._period)[1])
 
     def _calc_a_desired(self, context, output):
         state = self._state(context)
@@ -756,11 +760,12 @@ class MotionSource(LeafSystem):
                 context.get_time() - state.phase_start_time))
             return
         tracking = state.tracking
-        if tracking.v.size == 0 or tracking.v_previous.size == 0:
+        if tracking.v.size == 0 or state.status != MotionStatus.RUNNING:
+            # Holding (done, failed, idle): no feed-forward acceleration.
             output.SetFromVector(np.zeros(self._num_joints))
             return
-        output.SetFromVector((tracking.v - tracking.v_previous)
-                             / self._period)
+        output.SetFromVector(commanded_state(tracking, context.get_time(),
+                                             self._period)[2])
 
     def _calc_gripper_opening(self, context, output):
         output.SetAtIndex(0, self._state(context).gripper_opening)
