@@ -45,28 +45,33 @@ class ArmControlStack:
     torque_filter: TorqueSafetyFilter | None = None
 
 
-def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
-                       scenario: Scenario,
-                       ik_config: DifferentialIkConfig | None = None,
-                       model: ArmControlModel | None = None
-                       ) -> ArmControlStack:
-    """Adds trajectory source, safety filters and controller; leaves
-    `trajectory` and `step_command` of the source unconnected for the
-    caller."""
+@dc.dataclass
+class CommandChain:
+    """What AddCommandChain added between a command source and a station."""
+
+    controller: JointImpedanceController | None
+    safety_filter: CommandSafetyFilter | None
+    torque_filter: TorqueSafetyFilter | None
+
+
+def AddCommandChain(builder: DiagramBuilder, station: Diagram,
+                    scenario: Scenario, model: ArmControlModel, command: dict,
+                    gripper_opening=None, heartbeat=None) -> CommandChain:
+    """Wires a joint command to the station, through the safety filters.
+
+        command (q/v/a_desired ports) -> CommandSafetyFilter
+          -> JointImpedanceController -> TorqueSafetyFilter -> fr3.actuation
+        (position mode: the filtered q_desired -> fr3.position)
+
+    `heartbeat` (a port) feeds the safety filter's watchdog; without one the
+    watchdog is not connected. `gripper_opening` (a port) goes to the
+    station's gripper.position.
+    """
     prefix = scenario.arm_model
     driver = scenario.model_drivers.get(prefix)
     if not isinstance(driver, JointImpedanceDriver):
         driver = JointImpedanceDriver()
-    model = model or MakeArmControlModel(scenario, station)
-    source = builder.AddNamedSystem(
-        f"{prefix}.trajectory_source",
-        DifferentialIkTrajectorySource(
-            model, ik_config or DifferentialIkConfig(),
-            initial_gripper_opening=scenario.initial_gripper_opening))
     state = station.GetOutputPort(f"{prefix}.state_estimated")
-    builder.Connect(state, source.GetInputPort("robot_state"))
-    command = {name: source.GetOutputPort(name)
-               for name in ("q_desired", "v_desired", "a_desired")}
     # A hardware station says when its measurement is valid.
     ready_name = f"{prefix}.status_ok"
     ready = (station.GetOutputPort(ready_name)
@@ -80,12 +85,8 @@ def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
         for name, port in command.items():
             builder.Connect(port, safety_filter.GetInputPort(name))
         builder.Connect(state, safety_filter.GetInputPort("state_estimated"))
-        heartbeat = builder.AddNamedSystem(f"{prefix}.source_heartbeat",
-                                           TrackingHeartbeat())
-        builder.Connect(source.GetOutputPort("tracking"),
-                        heartbeat.GetInputPort("tracking"))
-        builder.Connect(heartbeat.GetOutputPort("heartbeat"),
-                        safety_filter.GetInputPort("heartbeat"))
+        if heartbeat is not None:
+            builder.Connect(heartbeat, safety_filter.GetInputPort("heartbeat"))
         if ready is not None:
             builder.Connect(ready, safety_filter.GetInputPort("robot_ready"))
         command = {name: safety_filter.GetOutputPort(name)
@@ -118,9 +119,44 @@ def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
     else:
         builder.Connect(command["q_desired"],
                         station.GetInputPort(f"{prefix}.position"))
-    if station.HasInputPort("gripper.position"):
-        builder.Connect(source.GetOutputPort("gripper_opening"),
+    if gripper_opening is not None and station.HasInputPort(
+            "gripper.position"):
+        builder.Connect(gripper_opening,
                         station.GetInputPort("gripper.position"))
+    return CommandChain(controller, safety_filter, torque_filter)
+
+
+def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
+                       scenario: Scenario,
+                       ik_config: DifferentialIkConfig | None = None,
+                       model: ArmControlModel | None = None
+                       ) -> ArmControlStack:
+    """Adds trajectory source, safety filters and controller; leaves
+    `trajectory` and `step_command` of the source unconnected for the
+    caller."""
+    prefix = scenario.arm_model
+    model = model or MakeArmControlModel(scenario, station)
+    source = builder.AddNamedSystem(
+        f"{prefix}.trajectory_source",
+        DifferentialIkTrajectorySource(
+            model, ik_config or DifferentialIkConfig(),
+            initial_gripper_opening=scenario.initial_gripper_opening))
+    state = station.GetOutputPort(f"{prefix}.state_estimated")
+    builder.Connect(state, source.GetInputPort("robot_state"))
+    command = {name: source.GetOutputPort(name)
+               for name in ("q_desired", "v_desired", "a_desired")}
+    heartbeat = None
+    if scenario.safety.enabled:
+        heartbeat_system = builder.AddNamedSystem(
+            f"{prefix}.source_heartbeat", TrackingHeartbeat())
+        builder.Connect(source.GetOutputPort("tracking"),
+                        heartbeat_system.GetInputPort("tracking"))
+        heartbeat = heartbeat_system.GetOutputPort("heartbeat")
+    chain = AddCommandChain(builder, station, scenario, model, command,
+                            source.GetOutputPort("gripper_opening"),
+                            heartbeat)
+    controller, safety_filter, torque_filter = (
+        chain.controller, chain.safety_filter, chain.torque_filter)
     return ArmControlStack(model=model, controller=controller,
                            trajectory_source=source,
                            safety_filter=safety_filter,

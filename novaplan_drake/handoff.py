@@ -136,7 +136,7 @@ from novaplan_drake.planning.transit import (
     make_transit_collision_model,
     solve_collision_free_ik,
 )
-from novaplan_drake.scenario import JointImpedanceDriver, Scenario
+from novaplan_drake.scenario import Scenario
 from novaplan_drake.types import (
     GripperSchedule,
     GroundedMotion,
@@ -700,19 +700,10 @@ def AddHandoffControlStack(builder: DiagramBuilder, station: Diagram,
     command publisher. `grounded_motion` and `step_command` are left for
     the caller.
     """
-    # Imported here: the hardware station and the filters pull in LCM.
-    from novaplan_drake.hardware_station import (
-        controller_compensates_gravity,
-    )
-    from novaplan_drake.safety import (
-        CommandSafetyFilter,
-        TorqueSafetyFilter,
-    )
+    # Imported here: the filters pull in LCM.
+    from novaplan_drake.control_stack import AddCommandChain
     config = config or MotionSourceConfig()
     prefix = scenario.arm_model
-    driver = scenario.model_drivers.get(prefix)
-    if not isinstance(driver, JointImpedanceDriver):
-        driver = JointImpedanceDriver()
     collision_model = make_transit_collision_model(
         scenario, padding=config.transit.padding,
         edge_step_size=config.transit.edge_step_size)
@@ -731,53 +722,10 @@ def AddHandoffControlStack(builder: DiagramBuilder, station: Diagram,
     command = {"q_desired": source.GetOutputPort("q_desired"),
                "v_desired": source.GetOutputPort("v_desired"),
                "a_desired": gate.GetOutputPort("a_desired")}
-    ready_name = f"{prefix}.status_ok"
-    ready = (station.GetOutputPort(ready_name)
-             if station.HasOutputPort(ready_name) else None)
-
-    safety_filter = None
-    if scenario.safety.enabled:
-        safety_filter = builder.AddNamedSystem(
-            f"{prefix}.safety_filter",
-            CommandSafetyFilter(model, scenario.safety))
-        for name, port in command.items():
-            builder.Connect(port, safety_filter.GetInputPort(name))
-        builder.Connect(state, safety_filter.GetInputPort("state_estimated"))
-        if ready is not None:
-            builder.Connect(ready, safety_filter.GetInputPort("robot_ready"))
-        command = {name: safety_filter.GetOutputPort(name)
-                   for name in command}
-
-    controller = None
-    torque_filter = None
-    if station.HasInputPort(f"{prefix}.actuation"):
-        controller = builder.AddNamedSystem(
-            f"{prefix}.impedance_controller",
-            JointImpedanceController(
-                model, driver,
-                compensate_gravity=controller_compensates_gravity(scenario)))
-        builder.Connect(state, controller.GetInputPort("state_estimated"))
-        for name, port in command.items():
-            builder.Connect(port, controller.GetInputPort(name))
-        actuation = controller.GetOutputPort("actuation")
-        if scenario.safety.enabled:
-            torque_filter = builder.AddNamedSystem(
-                f"{prefix}.torque_filter",
-                TorqueSafetyFilter(model, scenario.safety))
-            builder.Connect(actuation,
-                            torque_filter.GetInputPort("actuation_requested"))
-            if ready is not None:
-                builder.Connect(ready,
-                                torque_filter.GetInputPort("robot_ready"))
-            actuation = torque_filter.GetOutputPort("actuation")
-        builder.Connect(actuation,
-                        station.GetInputPort(f"{prefix}.actuation"))
-    else:
-        builder.Connect(command["q_desired"],
-                        station.GetInputPort(f"{prefix}.position"))
-    if station.HasInputPort("gripper.position"):
-        builder.Connect(source.GetOutputPort("gripper_opening"),
-                        station.GetInputPort("gripper.position"))
+    chain = AddCommandChain(builder, station, scenario, model, command,
+                            source.GetOutputPort("gripper_opening"))
+    controller, safety_filter, torque_filter = (
+        chain.controller, chain.safety_filter, chain.torque_filter)
     return HandoffControlStack(
         model=model, collision_model=collision_model, motion_source=source,
         controller=controller, safety_filter=safety_filter,
