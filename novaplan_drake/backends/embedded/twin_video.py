@@ -365,12 +365,14 @@ def _grasp_posture_and_pose(obj: SceneObject, R_WH: RotationMatrix,
     z_center = PALM_SIZE[2] / 2 + clearance + half_height
     p_HO = np.array([x_center, 0.0, z_center])
     angles = {}
-    grasp_height = z_center + 0.2 * half_height
-    # Index and middle on the far face at mid height; ring and little
-    # higher on it, clear of the top edge.
+    # Fingertips high on the side faces: the lower half of each face stays
+    # in view for the point tracker (a pinch at mid height hides it).
+    grasp_height = z_center - 0.45 * half_height
+    # Index and middle on the far face; ring and little higher on it,
+    # clear of the top edge.
     for name, height in (("index", grasp_height), ("middle", grasp_height),
-                         ("ring", z_center - 0.3 * half_height),
-                         ("little", z_center - 0.6 * half_height)):
+                         ("ring", z_center - 0.75 * half_height),
+                         ("little", z_center - 0.9 * half_height)):
         finger = FINGER_BY_NAME[name]
         target = [x_center + half_along + finger.radius + 0.001,
                   finger.p_HBase[1], height]
