@@ -8,16 +8,16 @@ set point, so a scenario can be smoke-tested as a whole program with a tiny
 import time
 
 import numpy as np
+from pydrake.common import RandomGenerator
+from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
 from novaplan_drake.control_stack import AddArmControlStack
 from novaplan_drake.scenario import ScenarioError, load_scenario
 from novaplan_drake.station import MakeStation
 from novaplan_drake.types import PoseTrajectory
-from pydrake.common.value import AbstractValue
-from pydrake.systems.primitives import ConstantValueSource
 
 
 def run(*, scenario, graphviz=None, meshcat=None) -> dict:
@@ -50,21 +50,23 @@ def run(*, scenario, graphviz=None, meshcat=None) -> dict:
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     diagram.SetRandomContext(simulator.get_mutable_context(),
-                             _generator(scenario.random_seed))
+                             RandomGenerator(scenario.random_seed))
     duration = scenario.simulation_duration
     if not np.isfinite(duration):
         raise ScenarioError("simulation_duration is infinite; set it in the "
                             "scenario or with --scenario-text")
     wall_start = time.perf_counter()
+    if scenario.hardware:
+        # Start everything from the robot's measured state, not the empty
+        # status before the first LCM message.
+        from novaplan_drake.hardware_station import (
+            InitializeWithMeasuredState,
+        )
+        InitializeWithMeasuredState(simulator, station)
     simulator.AdvanceTo(duration)
     return {"sim_seconds": duration,
             "wall_seconds": time.perf_counter() - wall_start,
             "num_cameras": len(scenario.cameras)}
-
-
-def _generator(seed):
-    from pydrake.common import RandomGenerator
-    return RandomGenerator(seed)
 
 
 def run_station(*, scenario_file, scenario_name, scenario_text,

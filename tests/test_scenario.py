@@ -10,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.common.yaml import yaml_load
 
 from novaplan_drake.resources import diagrams_dir, find_scenario_file
 from novaplan_drake.scenario import (
