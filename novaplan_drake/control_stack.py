@@ -161,3 +161,56 @@ def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
                            trajectory_source=source,
                            safety_filter=safety_filter,
                            torque_filter=torque_filter)
+
+
+@dc.dataclass
+class MotionSourceStack:
+    """The systems AddMotionSourceStack added, and the models they use."""
+
+    model: ArmControlModel
+    collision_model: object  # planning.transit.TransitCollisionModel
+    motion_source: object  # motion_source.MotionSource
+    controller: JointImpedanceController | None
+    safety_filter: CommandSafetyFilter | None = None
+    torque_filter: TorqueSafetyFilter | None = None
+
+
+def AddMotionSourceStack(builder: DiagramBuilder, station: Diagram,
+                         scenario: Scenario, model: ArmControlModel,
+                         config=None, collision_model=None
+                         ) -> MotionSourceStack:
+    """MotionSource -> the command chain (see AddCommandChain).
+
+    The same stack as AddArmControlStack with the collision-free motion
+    source in place of the differential-IK source. The collision model is
+    built from the scenario's model files unless given; `grounded_motion`
+    and `step_command` of the source are left for the caller. The safety
+    filter's watchdog stays unconnected: the source runs inside this
+    diagram, so it cannot stall apart from the command publisher.
+    """
+    from novaplan_drake.motion_source import (
+        MotionSource,
+        MotionSourceConfig,
+    )
+    from novaplan_drake.planning.transit import make_transit_collision_model
+    config = config or MotionSourceConfig()
+    prefix = scenario.arm_model
+    collision_model = collision_model or make_transit_collision_model(
+        scenario, padding=config.transit.padding,
+        edge_step_size=config.transit.edge_step_size)
+    source = builder.AddNamedSystem(
+        f"{prefix}.motion_source",
+        MotionSource(model, collision_model, config,
+                     initial_gripper_opening=scenario.initial_gripper_opening))
+    builder.Connect(station.GetOutputPort(f"{prefix}.state_estimated"),
+                    source.GetInputPort("robot_state"))
+    chain = AddCommandChain(
+        builder, station, scenario, model,
+        {name: source.GetOutputPort(name)
+         for name in ("q_desired", "v_desired", "a_desired")},
+        source.GetOutputPort("gripper_opening"))
+    return MotionSourceStack(model=model, collision_model=collision_model,
+                             motion_source=source,
+                             controller=chain.controller,
+                             safety_filter=chain.safety_filter,
+                             torque_filter=chain.torque_filter)

@@ -33,9 +33,7 @@ from novaplan_drake.flow_grounding import (
     FlowGroundingConfig,
     GroundingBackends,
 )
-from novaplan_drake.control_stack import AddCommandChain
-from novaplan_drake.motion_source import MotionSource
-from novaplan_drake.planning.transit import make_transit_collision_model
+from novaplan_drake.control_stack import AddMotionSourceStack
 from novaplan_drake.planner import NovaPlanPlanner, Phase, PlannerConfig
 from novaplan_drake.run_recorder import RunRecorder, atomic_write_json
 from novaplan_drake.scenario import Scenario, load_scenario
@@ -124,18 +122,8 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
 
     # The motion source, then the safety filters and the joint impedance
     # controller (the same command chain as every other stack).
-    source = builder.AddNamedSystem(
-        f"{scenario.arm_model}.motion_source",
-        MotionSource(arm_model, make_transit_collision_model(scenario),
-                     initial_gripper_opening=scenario.initial_gripper_opening))
-    builder.Connect(
-        station.GetOutputPort(f"{scenario.arm_model}.state_estimated"),
-        source.GetInputPort("robot_state"))
-    motion = AddCommandChain(
-        builder, station, scenario, arm_model,
-        {name: source.GetOutputPort(name)
-         for name in ("q_desired", "v_desired", "a_desired")},
-        source.GetOutputPort("gripper_opening"))
+    motion = AddMotionSourceStack(builder, station, scenario, arm_model)
+    source = motion.motion_source
 
     # Wiring: ports only.
     arm_state = station.GetOutputPort(f"{scenario.arm_model}.state_estimated")

@@ -84,9 +84,9 @@ awaiting request with a later `requested_at` exists: NovaPlan waits on one
 request at a time) are skipped with a log line; `max_request_age`
 makes old awaiting requests (of a planner that has given up) stale.
 
-The motion stack (AddHandoffControlStack) is MotionSource plus what the
-hardware needs: the safety filters, gravity compensated once, position
-mode. Perception, grasp selection and the source's planning run between
+The motion stack (control_stack.AddMotionSourceStack) is MotionSource
+plus what the hardware needs: the safety filters, gravity compensated once,
+position mode. Perception, grasp selection and the source's planning run between
 (or inside) diagram steps: on hardware the driver holds the arm meanwhile.
 """
 
@@ -104,16 +104,9 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-from pydrake.systems.framework import (
-    Diagram,
-    DiagramBuilder,
-    LeafSystem,
-)
+from pydrake.systems.framework import DiagramBuilder
 
-from novaplan_drake.controllers import (
-    ArmControlModel,
-    JointImpedanceController,
-)
+from novaplan_drake.control_stack import AddMotionSourceStack
 from novaplan_drake.diff_ik_source import (
     StepCommand,
     pose_error,
@@ -126,16 +119,8 @@ from novaplan_drake.grounding.transforms import (
     load_relative_ee_transforms,
     sha256_of_file,
 )
-from novaplan_drake.motion_source import (
-    MotionReport,
-    MotionSource,
-    MotionSourceConfig,
-)
-from novaplan_drake.planning.transit import (
-    TransitCollisionModel,
-    make_transit_collision_model,
-    solve_collision_free_ik,
-)
+from novaplan_drake.motion_source import MotionReport, MotionSourceConfig
+from novaplan_drake.planning.transit import solve_collision_free_ik
 from novaplan_drake.scenario import Scenario
 from novaplan_drake.types import (
     GripperSchedule,
@@ -649,89 +634,6 @@ def build_grounded_motion(motion_id: int, step: ExecutionStep,
 # ----- the diagram -----
 
 
-class _FeedforwardGate(LeafSystem):
-    """Passes a_desired while the motion source runs, zero otherwise.
-
-    Works around MotionSource keeping the differential IK's last
-    (v - v_previous) / period as a_desired after a motion is done (its
-    done branch does not zero v_previous), which the controller's
-    inertial feed-forward turns into a standing torque and centimetres of
-    static error. Harmless once the source is fixed.
-    """
-
-    def __init__(self, num_joints: int):
-        super().__init__()
-        self._a = self.DeclareVectorInputPort("a_desired", num_joints)
-        self._status = self.DeclareVectorInputPort("motion_status", 1)
-        self.DeclareVectorOutputPort("a_desired", num_joints, self._calc)
-
-    def _calc(self, context, output):
-        running = (int(round(self._status.Eval(context)[0]))
-                   == MotionStatus.RUNNING)
-        output.SetFromVector(self._a.Eval(context) if running
-                             else np.zeros(output.size()))
-
-
-@dc.dataclass
-class HandoffControlStack:
-    """The systems AddHandoffControlStack added."""
-
-    model: ArmControlModel
-    collision_model: TransitCollisionModel
-    motion_source: MotionSource
-    controller: JointImpedanceController | None
-    safety_filter: object | None = None
-    torque_filter: object | None = None
-
-
-def AddHandoffControlStack(builder: DiagramBuilder, station: Diagram,
-                           scenario: Scenario, model: ArmControlModel,
-                           config: MotionSourceConfig | None = None
-                           ) -> HandoffControlStack:
-    """MotionSource -> command safety filter -> impedance controller ->
-    torque safety filter -> station (position mode: filter -> fr3.position).
-
-    motion_source.AddMotionSourceStack's wiring plus what the hardware
-    needs, as control_stack.AddArmControlStack does it for the
-    differential-IK source: the safety filters (scenario.safety), gravity
-    compensated once (controller_compensates_gravity), position mode and
-    the station's status_ok. The watchdog input stays unconnected: the
-    source runs inside this diagram, so it cannot stall apart from the
-    command publisher. `grounded_motion` and `step_command` are left for
-    the caller.
-    """
-    # Imported here: the filters pull in LCM.
-    from novaplan_drake.control_stack import AddCommandChain
-    config = config or MotionSourceConfig()
-    prefix = scenario.arm_model
-    collision_model = make_transit_collision_model(
-        scenario, padding=config.transit.padding,
-        edge_step_size=config.transit.edge_step_size)
-    source = builder.AddNamedSystem(
-        f"{prefix}.motion_source",
-        MotionSource(model, collision_model, config,
-                     initial_gripper_opening=scenario.initial_gripper_opening))
-    state = station.GetOutputPort(f"{prefix}.state_estimated")
-    builder.Connect(state, source.GetInputPort("robot_state"))
-    gate = builder.AddNamedSystem(f"{prefix}.feedforward_gate",
-                                  _FeedforwardGate(model.num_joints))
-    builder.Connect(source.GetOutputPort("a_desired"),
-                    gate.GetInputPort("a_desired"))
-    builder.Connect(source.GetOutputPort("motion_status"),
-                    gate.GetInputPort("motion_status"))
-    command = {"q_desired": source.GetOutputPort("q_desired"),
-               "v_desired": source.GetOutputPort("v_desired"),
-               "a_desired": gate.GetOutputPort("a_desired")}
-    chain = AddCommandChain(builder, station, scenario, model, command,
-                            source.GetOutputPort("gripper_opening"))
-    controller, safety_filter, torque_filter = (
-        chain.controller, chain.safety_filter, chain.torque_filter)
-    return HandoffControlStack(
-        model=model, collision_model=collision_model, motion_source=source,
-        controller=controller, safety_filter=safety_filter,
-        torque_filter=torque_filter)
-
-
 @dc.dataclass(frozen=True)
 class ExecutionOutcome:
     """What the diagram did with one GroundedMotion."""
@@ -820,8 +722,8 @@ class HandoffStation:
             station = MakeStation(scenario, meshcat)
         self.station = builder.AddNamedSystem("station", station)
         model = MakeArmControlModel(scenario, self.station)
-        self.stack = AddHandoffControlStack(builder, self.station, scenario,
-                                            model, motion_config)
+        self.stack = AddMotionSourceStack(builder, self.station, scenario,
+                                          model, motion_config)
         self.model = model
         self.collision_model = self.stack.collision_model
         source = self.stack.motion_source

@@ -29,17 +29,9 @@ import time
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.framework import (
-    Diagram,
-    DiagramBuilder,
-    EventStatus,
-    LeafSystem,
-)
+from pydrake.systems.framework import EventStatus, LeafSystem
 
-from novaplan_drake.controllers import (
-    ArmControlModel,
-    JointImpedanceController,
-)
+from novaplan_drake.controllers import ArmControlModel
 from novaplan_drake.diff_ik_source import (
     FR3_MAX_ROTATIONAL_SPEED,
     FR3_MAX_TRANSLATIONAL_SPEED,
@@ -57,12 +49,10 @@ from novaplan_drake.planning.transit import (
     TransitCollisionModel,
     TransitConfig,
     TransitPlan,
-    make_transit_collision_model,
     minimum_jerk_scaling,
     plan_transit_to_configuration,
     solve_collision_free_ik,
 )
-from novaplan_drake.scenario import JointImpedanceDriver, Scenario
 from novaplan_drake.types import (
     GripperSchedule,
     GroundedMotion,
@@ -782,57 +772,3 @@ class MotionSource(LeafSystem):
             failed_phase=state.failed_phase, timings=dict(state.timings),
             phase_durations=dict(state.phase_durations),
             transit=state.transit, notes=state.notes))
-
-
-@dc.dataclass
-class MotionSourceStack:
-    """The systems AddMotionSourceStack added, and the models they use."""
-
-    model: ArmControlModel
-    collision_model: TransitCollisionModel
-    controller: JointImpedanceController
-    motion_source: MotionSource
-
-
-def AddMotionSourceStack(builder: DiagramBuilder, station: Diagram,
-                         scenario: Scenario, model: ArmControlModel,
-                         config: MotionSourceConfig | None = None,
-                         collision_model: TransitCollisionModel | None = None
-                         ) -> MotionSourceStack:
-    """Adds the motion source + joint impedance controller to a builder.
-
-    The same wiring as control_stack.AddArmControlStack, with MotionSource
-    in place of the differential-IK source. `model` is the controller's arm
-    model (station.MakeArmControlModel; this module may not import the
-    station). The collision model is built from the scenario's model files
-    unless given. `grounded_motion` and `step_command` of the source are
-    left for the caller to connect.
-    """
-    config = config or MotionSourceConfig()
-    prefix = scenario.arm_model
-    driver = scenario.model_drivers.get(prefix)
-    if not isinstance(driver, JointImpedanceDriver):
-        driver = JointImpedanceDriver()
-    collision_model = collision_model or make_transit_collision_model(
-        scenario, padding=config.transit.padding,
-        edge_step_size=config.transit.edge_step_size)
-    controller = builder.AddNamedSystem(
-        f"{prefix}.impedance_controller",
-        JointImpedanceController(model, driver))
-    source = builder.AddNamedSystem(
-        f"{prefix}.motion_source",
-        MotionSource(model, collision_model, config,
-                     initial_gripper_opening=scenario.initial_gripper_opening))
-    state = station.GetOutputPort(f"{prefix}.state_estimated")
-    builder.Connect(state, controller.GetInputPort("state_estimated"))
-    builder.Connect(state, source.GetInputPort("robot_state"))
-    for name in ("q_desired", "v_desired", "a_desired"):
-        builder.Connect(source.GetOutputPort(name),
-                        controller.GetInputPort(name))
-    builder.Connect(controller.GetOutputPort("actuation"),
-                    station.GetInputPort(f"{prefix}.actuation"))
-    if station.HasInputPort("gripper.position"):
-        builder.Connect(source.GetOutputPort("gripper_opening"),
-                        station.GetInputPort("gripper.position"))
-    return MotionSourceStack(model=model, collision_model=collision_model,
-                             controller=controller, motion_source=source)

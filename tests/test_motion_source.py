@@ -19,8 +19,8 @@ from pydrake.systems.primitives import (
 )
 
 from novaplan_drake.diff_ik_source import StepCommand, pose_error
+from novaplan_drake.control_stack import AddMotionSourceStack
 from novaplan_drake.motion_source import (
-    AddMotionSourceStack,
     MotionPhase,
     MotionSource,
     MotionSourceConfig,
