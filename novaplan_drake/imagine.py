@@ -26,18 +26,7 @@ from novaplan_drake.language import parse_action_text
 from novaplan_drake.scenario import ScenarioError, load_scenario
 from novaplan_drake.sensors import camera_intrinsics
 from novaplan_drake.station import MakeStation, station_plant
-
-
-def write_mp4(path: Path, frames: np.ndarray, fps: float):
-    """Writes RGB frames as an mp4 (OpenCV's mp4v codec)."""
-    height, width = frames.shape[1:3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"),
-                             fps, (width, height))
-    if not writer.isOpened():
-        raise RuntimeError(f"cannot open a video writer for {path}")
-    for frame in frames:
-        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    writer.release()
+from novaplan_drake.video_io import write_mp4
 
 
 def contact_sheet(videos, frames_per_row: int = 6,

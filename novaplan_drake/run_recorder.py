@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from novaplan_drake.types import GroundedMotion
+from novaplan_drake.video_io import write_mp4
 
 
 def _jsonable(value):
@@ -81,7 +82,6 @@ class RunRecorder:
                     fps: float):
         if self.root is None:
             return
-        from novaplan_drake.imagine import write_mp4
         folder = self._step_dir(step)
         folder.mkdir(parents=True, exist_ok=True)
         temporary = folder / f".{name}.tmp.mp4"

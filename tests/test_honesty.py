@@ -22,7 +22,8 @@ GUARDED = [
     "backends/embedded/depth_estimator.py",
     "backends/embedded/segmenter.py", "backends/embedded/point_tracker.py",
     "backends/embedded/hand_pose.py", "backends/embedded/grasp_proposer.py",
-    "planning", "safety.py", "visualization.py",
+    "planning", "safety.py", "visualization.py", "run_recorder.py",
+    "video_io.py",
 ]
 
 FORBIDDEN_MODULES = (
