@@ -691,12 +691,9 @@ class TwinScene:
         for body, X_WB in hand_body_poses(self.hand, X_WH, posture).items():
             self.plant.SetFreeBodyPose(self.plant_context, body, X_WB)
 
-    def render(self, with_hidden: bool):
-        rgb = self.sensor.color_image_output_port().Eval(
+    def render_rgb(self) -> np.ndarray:
+        return self.sensor.color_image_output_port().Eval(
             self.sensor_context).data[:, :, :3].copy()
-        if not with_hidden:
-            return rgb, None, None
-        return rgb, self.render_depth(), self.render_labels()
 
     def render_depth(self) -> np.ndarray:
         depth = self.sensor.depth_image_32F_output_port().Eval(
@@ -855,7 +852,7 @@ class TwinVideoGenerator:
         original = scene.objects()[plan.moved_object].X_WO
         for k in range(T):
             self._pose_frame(scene, plan, k)
-            frames[k], _, _ = scene.render(False)
+            frames[k] = scene.render_rgb()
             if plan.X_WH[k] is not None:
                 p_W = keypoints_W(plan.X_WH[k], plan.postures[k])
                 p_C = (X_CW.rotation().matrix() @ p_W.T).T + (
