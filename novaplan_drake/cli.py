@@ -183,8 +183,10 @@ def make_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", default="stacking",
                       help="the task (see novaplan_drake.tasks)")
     demo.add_argument("--method", default="novaplan",
-                      help="novaplan, novaflow, novaplan-no-hand-flow, "
-                           "novaplan-no-recovery or novaplan-greedy")
+                      choices=["novaplan", "novaflow",
+                               "novaplan-no-hand-flow",
+                               "novaplan-no-recovery", "novaplan-greedy"],
+                      help="the method or ablation (default novaplan)")
     demo.add_argument("--seed", type=int, default=0,
                       help="seed of the scene and every model call")
     demo.add_argument("--severity", choices=["clean", "default", "hard"],

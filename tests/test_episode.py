@@ -33,6 +33,14 @@ class TestEpisode(unittest.TestCase):
         with self.assertRaisesRegex(ValueError, "pi0"):
             planner_config_for("pi0", 0)
 
+    def test_demo_command_offers_every_method(self):
+        """`novaplan demo --method` accepts exactly episode.METHODS."""
+        from novaplan_drake.cli import make_parser
+        parser = make_parser()
+        demo = parser._subparsers._group_actions[0].choices["demo"]
+        (method,) = [a for a in demo._actions if a.dest == "method"]
+        self.assertEqual(tuple(method.choices), METHODS)
+
 
 if __name__ == "__main__":
     unittest.main()
