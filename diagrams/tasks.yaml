@@ -5,7 +5,7 @@
 Stacking:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: block_red
       file: package://novaplan_models/scene/block_red.sdf
@@ -29,8 +29,10 @@ Stacking:
     scene_camera:
       camera:
         name: scene_camera
-        width: 640
-        height: 360
+        # A D455 mode (848x480 at 87 x 58 degrees): the blocks are
+        # 40-60 px wide, at a third of the 1280x720 render cost.
+        width: 848
+        height: 480
         focal: !FovDegrees { x: 87.0 }
         fps: 10.0
         clipping_near: 0.05
@@ -42,6 +44,10 @@ Stacking:
         X_PB:
           base_frame: d455::d455_color_optical
       depth_noise: {}
+  # The twin imagines at the camera's resolution (the grounding tracks
+  # the blocks in the video's pixels).
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # The scenarios below share their drivers and camera (YAML anchors defined
 # in Sorting). Positions given here are defaults only: each task in
@@ -54,7 +60,7 @@ Stacking:
 Sorting:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: block_red
       file: package://novaplan_models/scene/block_red.sdf
@@ -86,8 +92,10 @@ Sorting:
     scene_camera:
       camera:
         name: scene_camera
-        width: 640
-        height: 360
+        # A D455 mode (848x480 at 87 x 58 degrees): the blocks are
+        # 40-60 px wide, at a third of the 1280x720 render cost.
+        width: 848
+        height: 480
         focal: !FovDegrees { x: 87.0 }
         fps: 10.0
         clipping_near: 0.05
@@ -99,6 +107,8 @@ Sorting:
         X_PB:
           base_frame: d455::d455_color_optical
       depth_noise: {}
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaPlan's hidden-object search: the blue block is in one of the two
 # drawers (the seed chooses); put it on top of the cabinet. The cabinet

@@ -1,31 +1,8 @@
 # The station's fixed models: table, FR3 + gripper, camera on a stand.
 # Scenarios include it with add_directives (see diagrams/scenarios.yaml).
 directives:
-- add_model:
-    name: table
-    file: package://novaplan_models/scene/table.sdf
-- add_weld:
-    parent: world
-    child: table::table_top
-    # The table top spans x in [-0.2, 1.2], y in [-0.5, 0.5].
-    X_PC:
-      translation: [0.5, 0.0, 0.0]
-- add_model:
-    name: fr3
-    file: package://novaplan_models/fr3/fr3.urdf
-- add_weld:
-    parent: world
-    child: fr3::fr3_link0
-- add_model:
-    name: robotiq_2f85
-    file: package://novaplan_models/robotiq_2f85/robotiq_2f85.urdf
-- add_weld:
-    parent: fr3::fr3_link8
-    child: robotiq_2f85::robotiq_mount
-    # As the Franka Hand is mounted: yawed -45 degrees about the flange
-    # axis, so the fingers close along world y at the ready posture.
-    X_PC:
-      rotation: !Rpy { deg: [0.0, 0.0, -45.0] }
+- add_directives:
+    file: package://novaplan_models/station_arm.dmd.yaml
 - add_model:
     name: camera_stand
     file: package://novaplan_models/scene/camera_stand.sdf

@@ -237,6 +237,17 @@ class FlowGroundingConfig:
     # flow's fit.
     reanchor_min_support: float = 0.5
     reanchor_required: bool = True
+    # Occlusion gaps (a hand over the object while it places it): a frame
+    # after a run of unregistered frames is re-acquired from the last
+    # registered motion (held, and moved so the object's points fall on
+    # the frame's mask), up to this many frames after it (0: never).
+    reanchor_max_gap_frames: int = 16
+    # A gap between two registered frames is bridged (the motion
+    # interpolated, the frames valid) when the object turned at most this
+    # much and moved at most this much per frame across it: a plausible
+    # carry under the hand, not a jump the switching rule must see.
+    reanchor_gap_max_rotation_deg: float = 30.0
+    reanchor_gap_max_speed_m_per_frame: float = 0.02
 
     # --- hand flow (interop 7.2)
     hand_epsilon: float = 0.9
@@ -356,6 +367,10 @@ class FlowGroundingConfig:
                 f"FlowGroundingConfig: num_query_points must be >= 1 and "
                 f"min_visible_points >= 3, got {self.num_query_points} and "
                 f"{self.min_visible_points}")
+        if self.reanchor_max_gap_frames < 0:
+            raise ValueError(
+                f"FlowGroundingConfig.reanchor_max_gap_frames must be >= 0, "
+                f"got {self.reanchor_max_gap_frames}")
         if self.reanchor_window_px < 3 or self.reanchor_window_px % 2 == 0:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_window_px must be odd and "
@@ -980,11 +995,26 @@ def reanchor_object_motions(
     methods = ["identity"]
     registration = _FrameRegistration(gray_frames, object_depth, masks,
                                       intrinsics, p_C0_points, config)
+    last_registered = 0
+    surface_0 = _object_surface(object_depth[0], masks[0], intrinsics)
     for frame in range(1, num_frames):
         # Starts, best first: the previous registration carried by the
         # flow's own step; by its velocity; held still; the flow's fit.
         previous_ok = refined_valid[frame - 1]
         starts = []
+        if (not previous_ok and frame - last_registered
+                <= config.reanchor_max_gap_frames):
+            # After an occlusion gap the chained tracks are gone: start
+            # again from the last registered motion, held, and moved so
+            # the object's points are centred on what the frame shows.
+            held = refined[last_registered]
+            surface_t = _object_surface(object_depth[frame], masks[frame],
+                                        intrinsics)
+            if surface_0 is not None and surface_t is not None:
+                aligned = _surface_aligned_start(held, surface_0, surface_t)
+                if aligned is not None:
+                    starts.append(aligned)
+            starts.append(held.copy())
         if valid[frame] and valid[frame - 1] and previous_ok:
             starts.append(refined[frame - 1] @ inverse_rigid(
                 motions[frame - 1]) @ motions[frame])
@@ -1012,15 +1042,100 @@ def reanchor_object_motions(
             support[frame] = share
             residuals[frame] = rms
             methods.append("reanchored" if valid[frame] else "recovered")
+            last_registered = frame
         elif valid[frame] and not config.reanchor_required:
             refined_valid[frame] = True
             methods.append("flow")
+            last_registered = frame
         else:
             refined[frame] = motions[frame] if valid[frame] else (
                 refined[frame - 1])
             methods.append("unconfirmed" if valid[frame] else "failed")
+    _bridge_gaps(refined, refined_valid, methods, config)
     return ReanchoredMotions(refined, refined_valid, num_points, support,
                              residuals, tuple(methods))
+
+
+def _object_surface(object_depth_t: np.ndarray, mask_t: np.ndarray,
+                    intrinsics: CameraIntrinsics, max_points: int = 1500):
+    """The object's visible surface in one frame (camera frame), at most
+    `max_points` of it evenly chosen, or None where under 20 pixels."""
+    rows, columns = np.nonzero(mask_t & np.isfinite(object_depth_t))
+    if rows.size < 20:
+        return None
+    step = max(1, rows.size // max_points)
+    rows, columns = rows[::step], columns[::step]
+    pixels = np.stack([columns, rows], axis=1).astype(np.float64)
+    return lift_pixels(pixels, object_depth_t[rows, columns], intrinsics)
+
+
+def _surface_aligned_start(X_held: np.ndarray, surface_0: np.ndarray,
+                           surface_t: np.ndarray, iterations: int = 12):
+    """A start for re-acquiring the object after a gap: X_held moved by a
+    trimmed ICP of frame 0's visible surface onto frame t's.
+
+    Both surfaces are what the camera saw of the object, so where it
+    turned little they overlap and their alignment is the motion to a few
+    millimetres; the registration against frame 0 then refines it (and
+    refuses it, where the alignment is wrong).
+    """
+    source = _transform_points(X_held, surface_0)
+    correction = np.eye(4)
+    correction[:3, 3] = surface_t.mean(axis=0) - source.mean(axis=0)
+    tree = cKDTree(surface_t)
+    for iteration in range(iterations):
+        moved = _transform_points(correction, source)
+        distance, index = tree.query(moved)
+        keep = distance <= (0.02 if iteration < 4 else 0.008)
+        if np.count_nonzero(keep) < 10:
+            return None
+        R, p = kabsch(moved[keep], surface_t[index[keep]])
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = R, p
+        correction = step @ correction
+    return correction @ X_held
+
+
+def _interpolate_motion(X_a: np.ndarray, X_b: np.ndarray, s: float):
+    """The motion a fraction s of the way from X_a to X_b (slerp)."""
+    from scipy.spatial.transform import Rotation
+    relative = Rotation.from_matrix(X_a[:3, :3].T @ X_b[:3, :3]).as_rotvec()
+    X = np.eye(4)
+    X[:3, :3] = X_a[:3, :3] @ Rotation.from_rotvec(s * relative).as_matrix()
+    X[:3, 3] = (1.0 - s) * X_a[:3, 3] + s * X_b[:3, 3]
+    return X
+
+
+def _bridge_gaps(motions: np.ndarray, valid: np.ndarray, methods: list,
+                 config: FlowGroundingConfig) -> None:
+    """Interpolates the motion across plausible occlusion gaps, in place.
+
+    A run of invalid frames between two valid ones, at most
+    `reanchor_max_gap_frames` long, across which the object turned at most
+    `reanchor_gap_max_rotation_deg` and moved at most
+    `reanchor_gap_max_speed_m_per_frame` per frame, becomes valid and
+    "interpolated". A flip or a jump is not bridged: its frames stay
+    invalid for the switching rule.
+    """
+    if config.reanchor_max_gap_frames <= 0:
+        return
+    registered = np.flatnonzero(valid)
+    for before, after in zip(registered[:-1], registered[1:]):
+        gap = int(after - before)
+        if gap <= 1 or gap - 1 > config.reanchor_max_gap_frames:
+            continue
+        X_a, X_b = motions[before], motions[after]
+        turn = math.degrees(float(rotation_angle(X_a[:3, :3].T
+                                                 @ X_b[:3, :3])))
+        speed = float(np.linalg.norm(X_b[:3, 3] - X_a[:3, 3])) / gap
+        if (turn > config.reanchor_gap_max_rotation_deg
+                or speed > config.reanchor_gap_max_speed_m_per_frame):
+            continue
+        for frame in range(before + 1, after):
+            motions[frame] = _interpolate_motion(
+                X_a, X_b, (frame - before) / gap)
+            valid[frame] = True
+            methods[frame] = "interpolated"
 
 
 def motion_interval_from_tracks(tracks_px: np.ndarray,
