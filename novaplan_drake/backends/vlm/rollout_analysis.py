@@ -18,6 +18,7 @@ scene graph perceived there (with depth):
   move (where it still stands), and in every later frame where it moves;
   the score is 0 without contact at the onset, else the fraction of moving
   frames with contact, halved if the object shakes after it came to rest
+  (judged on the last fifth of the frames where the hand has let go)
   or dips below its straight path while carried, and cut to a fifth if it
   vanishes while it moves with no hand over where it just was.
 - flow_matches_action: the direction and length of the object's image
@@ -263,7 +264,12 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
                     break
     if vanished:
         plausible *= 0.2
-    rest = [c for c in centroids[-max(2, T // 5):] if c is not None]
+    # Shaking is judged where the hand has let go: a hand at the object
+    # hides part of it, and the visible part's centroid moves as it leaves.
+    window = max(2, T // 5)
+    rest = [c for k, c in enumerate(centroids[-window:], start=T - window)
+            if c is not None and mask_distance(hands[k], masks[k][track])
+            > contact_px]
     shaking = len(rest) >= 2 and float(np.std(np.array(rest), axis=0).max()) \
         > 0.12 * block_px
     if shaking:

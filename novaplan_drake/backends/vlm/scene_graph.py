@@ -780,6 +780,8 @@ class _OcclusionContext:
         self.masks = name_masks
         self.hand = hand if hand is not None and hand.any() else None
         self.camera = camera
+        # Objects found where the prior scene had them (kept as they were).
+        self.still = set()
         self._fronts = {}
 
     def bin_front(self, bin_object) -> np.ndarray:
@@ -975,9 +977,40 @@ def _prior_still(candidate, prior: SceneGraph | None, context, config):
     # known pose yet. The fit still follows the mask if it moved.
     fit = fit_box(candidate.mask, context.all_others(known.name),
                   context.camera, known.size, known.bottom_z, known.xy)
-    if fit is None or np.linalg.norm(fit.xy - known.xy) > 0.01:
+    if fit is None:
         return None
-    return fit, known
+    if np.linalg.norm(fit.xy - known.xy) <= 0.01:
+        return fit, known
+    # The fit can slide where most of the object is hidden (a block put on
+    # top of it covers its top face). A hidden object loses pixels but
+    # gains none: if its mask still lies within its silhouette at the prior
+    # pose, it has not moved.
+    if _within_silhouette(candidate.mask, known, context.camera):
+        return dc.replace(fit, xy=np.array(known.xy, dtype=float),
+                          yaw=float(known.yaw)), known
+    return None
+
+
+def _within_silhouette(mask: np.ndarray, known, camera,
+                       margin_px: int = 2,
+                       max_outside_fraction: float = 0.05) -> bool:
+    """Whether `mask` lies within the silhouette of `known` at its pose
+    (dilated by `margin_px`), but for `max_outside_fraction` of it."""
+    uv = camera.project(box_corners_W(known.xy, known.yaw, known.bottom_z,
+                                      known.size))
+    if not np.all(np.isfinite(uv)):
+        return False
+    silhouette = np.zeros(mask.shape, np.uint8)
+    hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+    cv2.fillConvexPoly(silhouette, hull, 1, lineType=cv2.LINE_8, shift=4)
+    if margin_px > 0:
+        silhouette = cv2.dilate(silhouette, np.ones(
+            (2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
+    area = int(np.count_nonzero(mask))
+    if area == 0:
+        return False
+    outside = int(np.count_nonzero(mask & (silhouette == 0)))
+    return outside <= max_outside_fraction * area
 
 
 def _fit_blocks_2d(block_candidates, context, objects, prior, config):
@@ -1000,6 +1033,9 @@ def _fit_blocks_2d(block_candidates, context, objects, prior, config):
         still = _prior_still(candidate, prior, context, config)
         if still is not None:
             fit, known = still
+            # It stands where it stood: the depth-order refit below must not
+            # slide it under what now hides it.
+            context.still.add(known.name)
             results[known.name] = _block_object(candidate, fit,
                                                 known.bottom_z, config,
                                                 from_depth=False)
@@ -1106,6 +1142,8 @@ def _refine_by_depth_order(objects: dict, context) -> dict:
               if n in context.masks and np.all(np.isfinite(o.position_W))}
     result = dict(objects)
     for name, obj in placed.items():
+        if name in context.still:
+            continue
         occluders = context.in_front_of(name, obj.kind, obj.position_W,
                                         placed)
         fit = fit_box(context.masks[name], occluders, context.camera,
