@@ -144,10 +144,12 @@ class AntipodalGraspProposerTest(unittest.TestCase):
 
     def test_table_collisions_are_rejected(self):
         """With the table cloud no grasp's fingers, palm or approach path
-        reach below the table top; without it, some would."""
+        reach below the table top; without it, some would. (The check is
+        against the cloud's points, 4 mm apart: a thin finger may pass a
+        fraction of a millimetre below the plane between them.)"""
         for grasp in self.block_on_table_grasps:
             self.assertGreaterEqual(gripper_corners_W(grasp)[:, 2].min(),
-                                    -1e-6)
+                                    -1e-3)
         lowest = [gripper_corners_W(g)[:, 2].min()
                   for g in self.block_grasps]
         self.assertLess(min(lowest), -0.01)

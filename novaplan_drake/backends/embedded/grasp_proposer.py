@@ -52,7 +52,10 @@ The algorithm:
    two pads), clearance (the scene's distance to the gripper's boxes,
    capped at clearance_cap_m).
 6. Non-maximum suppression (translation and rotation, up to the half-turn
-   symmetry), best first; X_OG in the object frame O (X_FO, default O = F).
+   symmetry), best first, where grasps whose closing line passes more than
+   `max_gravity_lever_m` from the object's centre (horizontally, across
+   the closing axis: the object would swing down about the pads) come
+   after all others; X_OG in the object frame O (X_FO, default O = F).
 
 Each GraspCandidate's `opening` is the width between the pads at contact;
 its metadata holds "pregrasp_opening" (the opening to approach with: the
@@ -154,6 +157,12 @@ class AntipodalGraspConfig:
     weight_clearance: float = 0.1
     centring_scale_m: float = 0.02
     clearance_cap_m: float = 0.01
+    # Pads hold an object like a hinge (a small contact patch resists
+    # little torque about the closing axis): a grasp whose closing line
+    # passes further than this from the object's centre, seen along
+    # gravity, lets it swing down in the fingers. Such grasps are ranked
+    # after every grasp within it (0 turns the rule off).
+    max_gravity_lever_m: float = 0.006
     # --- non-maximum suppression
     nms_distance_m: float = 0.01
     nms_angle_deg: float = 20.0
@@ -570,8 +579,17 @@ class AntipodalGraspProposer:
                                         else math.degrees(worst_angle)),
                 "single_view": single_view,
                 "scene_clearance_m": float(clearances[k]),
+                "gravity_lever_m": self._gravity_lever(centroid - centres[k],
+                                                       R_FG[:, 1]),
                 "score_terms": terms})
         return results
+
+    def _gravity_lever(self, r_F: np.ndarray, closing_F: np.ndarray) -> float:
+        """The lever arm of gravity about the closing line: the centre's
+        offset `r_F` from the TCP across the closing axis, horizontally."""
+        R_WF = self.X_WF.rotation().matrix()
+        r_W, closing_W = R_WF @ r_F, R_WF @ closing_F
+        return float(abs(r_W @ np.cross([0.0, 0.0, 1.0], closing_W)))
 
     def _finger_and_palm_extents(self, openings):
         """Per candidate, the boxes' bounds in G (symmetric about x and y):
@@ -651,7 +669,9 @@ class AntipodalGraspProposer:
 
     def _non_maximum_suppression(self, candidates, max_grasps: int):
         config = self.config
-        ordered = sorted(candidates, key=lambda c: -c["score"])
+        limit = config.max_gravity_lever_m
+        ordered = sorted(candidates, key=lambda c: (
+            limit > 0 and c["gravity_lever_m"] > limit, -c["score"]))
         kept = []
         max_angle = math.radians(config.nms_angle_deg)
         for candidate in ordered:
