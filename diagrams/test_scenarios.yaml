@@ -103,3 +103,8 @@ OneOfEverything:
     grasp: {}
     vlm:
       backend: embedded
+  planner:
+    planning_mode: greedy
+    beam_width: 1
+    execution_candidates: 4
+    max_attempts_per_step: 2

@@ -53,8 +53,10 @@ METHODS = ("novaplan", "novaflow", "novaplan-no-hand-flow",
            "novaplan-no-recovery", "novaplan-greedy")
 
 
-def planner_config_for(method: str, seed: int, **overrides) -> PlannerConfig:
-    """The planner settings of a method or ablation."""
+def planner_config_for(method: str, seed: int, base: PlannerConfig | None = None,
+                       **overrides) -> PlannerConfig:
+    """The planner settings of a method or ablation, on top of `base` (the
+    scenario's planner settings; the defaults without one)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; methods: {METHODS}")
     settings = dict(seed=seed)
@@ -67,7 +69,7 @@ def planner_config_for(method: str, seed: int, **overrides) -> PlannerConfig:
     elif method == "novaplan-greedy":
         settings["planning_mode"] = "greedy"
     settings.update(overrides)
-    return PlannerConfig(**settings)
+    return dc.replace(base or PlannerConfig(), **settings)
 
 
 @dc.dataclass
@@ -88,7 +90,8 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
     """Builds the episode's diagram (see the module docstring)."""
     builder = DiagramBuilder()
     camera_name = next(iter(scenario.cameras))
-    config = planner_config_for(method, seed, **(planner_overrides or {}))
+    config = planner_config_for(method, seed, scenario.planner,
+                                **(planner_overrides or {}))
 
     # The station, simulated from the scenario.
     station = builder.AddNamedSystem("station", MakeStation(scenario,

@@ -22,6 +22,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from pydrake.systems.sensors import CameraConfig
 from pydrake.visualization import VisualizationConfig
 
+from novaplan_drake.planner_config import PlannerConfig
 from novaplan_drake.backends.config import BackendsConfig
 from novaplan_drake.resources import find_scenario_file
 
@@ -345,6 +346,11 @@ class Scenario:
 
     # The command filter and watchdog (both modes).
     safety: SafetyConfig = dc.field(default_factory=SafetyConfig)
+
+    # The NovaPlan planner's settings (search widths, candidates, attempt
+    # bounds; the paper's by default). `novaplan demo --method` and the
+    # benchmark's ablations apply their own settings on top.
+    planner: PlannerConfig = dc.field(default_factory=PlannerConfig)
 
 
 class ScenarioError(ValueError):

@@ -33,6 +33,29 @@ class TestEpisode(unittest.TestCase):
         with self.assertRaisesRegex(ValueError, "pi0"):
             planner_config_for("pi0", 0)
 
+    def test_scenario_planner_settings_reach_the_planner(self):
+        """The scenario's `planner:` is the base; a method's ablation and
+        the overrides apply on top."""
+        scenario = load_scenario(filename="test_scenarios.yaml",
+                                 scenario_name="OneOfEverything")
+        self.assertEqual(scenario.planner.execution_candidates, 4)
+        config = planner_config_for("novaplan-no-recovery", 3,
+                                    scenario.planner, beam_width=2)
+        self.assertEqual(config.planning_mode, "greedy")
+        self.assertEqual(config.execution_candidates, 4)
+        self.assertFalse(config.recovery_enabled)
+        self.assertEqual((config.seed, config.beam_width), (3, 2))
+        task = get_task("stacking")
+        stacking = load_scenario(
+            filename=task.scenario_file, scenario_name=task.scenario_name,
+            scenario_text="{planner: {execution_candidates: 3}}")
+        episode = build_episode(scenario=stacking, task=task, seed=0)
+        self.assertEqual(episode.planner._config.execution_candidates, 3)
+        with self.assertRaisesRegex(Exception, "beam_widht"):
+            load_scenario(filename=task.scenario_file,
+                          scenario_name=task.scenario_name,
+                          scenario_text="{planner: {beam_widht: 3}}")
+
     def test_demo_command_offers_every_method(self):
         """`novaplan demo --method` accepts exactly episode.METHODS."""
         from novaplan_drake.cli import make_parser
