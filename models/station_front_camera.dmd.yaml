@@ -4,11 +4,13 @@
 # 20-25 px wide at 640x360, too few for tracking it under a hand; NovaPlan's
 # own camera looks at its blocks from about 0.6 m at 1280x720.
 #
-# The colour optical frame is at (0.90, 0.0, 0.40) m in the world, looking
-# at (0.51, 0.0, 0.05) m, 0.52 m away and 42 degrees down: a stack of four
+# The colour optical frame is at (1.10, 0.0, 0.50) m in the world, looking
+# at (0.50, 0.0, 0.05) m, 0.75 m away and 37 degrees down: a stack of four
 # blocks is seen from the side, its layers apart, and the face of a block
-# that a hand grasps across the line of sight stays in view. The clamp and
-# its frame are outside the view and not modelled.
+# that a hand grasps across the line of sight stays in view. Every point of
+# the workspace (x 0.40-0.62, |y| < 0.22, up to a four-block stack) is
+# beyond the D455's 0.52 m minimum depth range. The clamp and its frame are
+# outside the view and not modelled.
 directives:
 - add_directives:
     file: package://novaplan_models/station_arm.dmd.yaml
@@ -21,5 +23,5 @@ directives:
     # X_W,screw = X_W,optical * X_screw,optical^-1 (the URDF's optical
     # frame is 11/-12/15 mm from the screw).
     X_PC:
-      translation: [0.9181, -0.0115, 0.3967]
-      rotation: !Rpy { deg: [0.0, 41.906, 180.0] }
+      translation: [1.1177, -0.0115, 0.4952]
+      rotation: !Rpy { deg: [0.0, 36.87, 180.0] }
