@@ -245,7 +245,15 @@ def run_episode(*, task_name: str = "stacking", method: str = "novaplan",
     # Ground truth, for the score only.
     outcome = task.progress(plant, plant_context)
     steps = max(state.step, 1) if state is not None else 1
-    deliberation = sum(state.timings.values()) if state else 0.0
+    timings = dict(state.timings) if state else {}
+    # Deliberation: the planner's updates (its model calls included) and
+    # the grounding (its own system: perception backends and geometry).
+    # Framework overhead: the planner's updates less its model calls (the
+    # state, the observation, the run directory).
+    deliberation = (timings.get("planner_update", 0.0)
+                    + timings.get("grounding", 0.0))
+    overhead = timings.get("planner_update", 0.0) - sum(
+        timings.get(key, 0.0) for key in ("video", "ranking", "vlm"))
     result = {
         "task": task_name, "method": method, "seed": seed,
         "severity": getattr(scenario.backends.video, "severity", None),
@@ -257,7 +265,8 @@ def run_episode(*, task_name: str = "stacking", method: str = "novaplan",
         "planner_reason": state.reason if state else "",
         "sim_seconds": root.get_time(), "wall_seconds": wall_seconds,
         "deliberation_seconds_per_step": deliberation / steps,
-        "timings": dict(state.timings) if state else {},
+        "framework_overhead_seconds_per_step": max(overhead, 0.0) / steps,
+        "timings": timings,
         "run_dir": str(run_dir),
     }
     atomic_write_json(run_dir / "summary.json", result)

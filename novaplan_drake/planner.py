@@ -219,13 +219,20 @@ def beam_search(vlm, video, goal: str, observation: Observation, *,
     return list(best.actions)
 
 
-def _total_seconds(value) -> float:
-    if isinstance(value, dict):
-        return float(sum(_total_seconds(v) for v in value.values()))
-    try:
-        return float(value or 0.0)
-    except (TypeError, ValueError):
+def _grounding_seconds(seconds, key: str = "total") -> float:
+    """A grounding's reported time: its "total" (or `key`) when it gives
+    one (the per-stage and per-backend entries are parts of it), else the
+    sum of what it gives."""
+    if not isinstance(seconds, dict):
+        try:
+            return float(seconds or 0.0)
+        except (TypeError, ValueError):
+            return 0.0
+    if key in seconds:
+        return _grounding_seconds(seconds[key])
+    if key != "total":
         return 0.0
+    return float(sum(_grounding_seconds(v) for v in seconds.values()))
 
 
 def _action_key(action: Action | None):
@@ -356,6 +363,7 @@ class NovaPlanPlanner(LeafSystem):
     # ----- the update -----
 
     def _update(self, context, state_out):
+        update_start = time.perf_counter()
         old = self._state(context)
         state = copy.copy(old)
         state.timings = dict(old.timings)
@@ -377,6 +385,9 @@ class NovaPlanPlanner(LeafSystem):
             if state.phase == phase and phase not in (Phase.PREPARE_STEP,
                                                       Phase.RECOVER):
                 break
+        # The planner's whole update, model calls included: what is not in
+        # the model keys (video, ranking, vlm) is the planner's own work.
+        _add_time(state.timings, "planner_update", update_start)
         state_out.get_mutable_abstract_state(self._state_index).set_value(
             state)
         if state.phase in (Phase.DONE, Phase.FAILED) and old.phase not in (
@@ -570,8 +581,12 @@ class NovaPlanPlanner(LeafSystem):
             return True  # the grounding has not seen this reference yet
         # The grounding may have run inside another system's event (the
         # motion source reads the same port); it reports its own time.
+        seconds = motion.quality.get("seconds")
         state.timings["grounding"] = state.timings.get(
-            "grounding", 0.0) + _total_seconds(motion.quality.get("seconds"))
+            "grounding", 0.0) + _grounding_seconds(seconds)
+        state.timings["grounding_backends"] = state.timings.get(
+            "grounding_backends", 0.0) + _grounding_seconds(seconds,
+                                                            "backends")
         self._recorder.write_grounded_motion(state.step, motion,
                                              state.reference.observation.X_WC)
         if motion.valid:
@@ -692,10 +707,13 @@ class NovaPlanPlanner(LeafSystem):
         seed = self._step_seed(state) + 31 * state.recoveries
         mode, finger, pixel = GroundingMode.AUTO, "index", None
         if choice.mode == RecoveryMode.NON_PREHENSILE:
+            # The poke keeps the step's target: what the object must line
+            # up with (the recovery prompt says so too).
             action = Action(text=choice.prompt or f"poke the "
                             f"{action.track_object}",
                             track_object=action.track_object, verb="push",
-                            object=action.track_object)
+                            object=action.track_object,
+                            target=action.target, relation=action.relation)
             mode = GroundingMode.NON_PREHENSILE
             finger, pixel = choice.contact_finger, choice.contact_pixel
         extra = {}

@@ -74,6 +74,8 @@ from novaplan_drake.types import (
     fingertip_index,
 )
 
+PUSH_VERBS = ("push", "poke", "nudge", "slide")
+
 ARTIFACTS = ("placement_error", "wrong_object", "telekinesis",
              "temporal_jitter", "geometric_warp", "hand_out_of_view",
              "implausible_motion")
@@ -476,7 +478,7 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
     carry_end = min(carry_end, T - 4)
     release_end = min(carry_end + 3, T - 1)
 
-    pushing = action.verb in ("push", "poke", "nudge", "slide")
+    pushing = action.verb in PUSH_VERBS
     if pushing:
         direction = X_WO_goal.translation() - obj.X_WO.translation()
         direction[2] = 0
@@ -767,6 +769,18 @@ class TwinVideoGenerator:
         if last_frame is not None:
             goal_override = self._goal_from_last_frame(scene, snapshot,
                                                        action, last_frame)
+            if (action.verb in PUSH_VERBS and action.target
+                    and action.relation == "on"):
+                # A corrective poke that names what the object must line
+                # up with ("...so that it lines up with the red block") is
+                # aimed there, at the height the last frame shows: the
+                # last frame may be the very rollout whose placement was
+                # off.
+                scene.pose_snapshot(snapshot)
+                for name, X_WO in overrides.items():
+                    scene.set_object_pose(name, X_WO)
+                goal_override = goal_pose(action, scene.objects(),
+                                          action.track_object)
         videos = []
         for rollout in range(num_rollouts):
             rollout_seed = int(np.random.default_rng(

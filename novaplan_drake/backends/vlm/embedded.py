@@ -30,7 +30,8 @@ that times out would.
 
 Verification compares the track object's pose in the post-execution image
 with its pose in the target image, both from the same silhouette estimator
-(so their biases cancel): success within `success_tolerance_m` (1 cm) at
+(so their biases cancel), or, for a block put on a block, with the sub-goal
+centred on that block (an imagined target can be off itself): success within `success_tolerance_m` (1 cm) at
 the same support height; `misalignment` up to `misalignment_max_m`;
 `slippage` when it rests lower than the target shows (dropped, slipped
 off); `no_change` when it did not move from the start image (or
@@ -506,6 +507,14 @@ class EmbeddedVlm:
         else:
             aim_xy, aim_bottom = aim.xy, aim.bottom_z
             aim_note = "the target image"
+        centred = _centred_on_block(action, s1)
+        if centred is not None:
+            # A block put on a block is judged against the sub-goal, centred
+            # on it: an imagined target that is itself off (a video's
+            # placement error) must not make an offset stack a success.
+            aim_xy, aim_bottom = centred
+            aim_note = (f"the sub-goal (centred on the "
+                        f"{display_name(action.target)})")
         disturbed = []
         for other in s1.names():
             if other == track or other not in s0:
@@ -662,7 +671,10 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
-        if goal is not None:
+        centred = _centred_on_block(action, now)
+        if centred is not None:
+            aim_xy, aim_bottom = centred
+        elif goal is not None:
             aim_xy, aim_bottom = goal.xy, goal.bottom_z
         else:
             expected = expected_goal(action, now)
@@ -873,3 +885,15 @@ def _chinese_prompt(scene: SceneGraph, action: Action) -> str:
         motion = f"用指尖抓起{name}，把它放在桌面上"
     return (f"{scene_text}一只人手从上方伸入画面，{motion}，然后松开手并移出"
             f"画面。只有{name}在被手接触时移动，相机保持不动。")
+
+
+def _centred_on_block(action: Action, scene) -> tuple | None:
+    """(xy, bottom) of the sub-goal "on a block", centred on that block as
+    `scene` shows it; None for other sub-goals (bins, sides, pushes)."""
+    if (action.relation or "on") != "on" or not action.target:
+        return None
+    target = scene.get(action.target)
+    if target is None or target.kind != "block" or not np.all(
+            np.isfinite(target.position_W)):
+        return None
+    return expected_goal(action, scene)
