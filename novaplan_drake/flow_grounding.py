@@ -227,8 +227,9 @@ class FlowGroundingConfig:
     reanchor_pyramid_levels: int = 2
     reanchor_forward_backward_px: float = 0.5
     # Extra frame-0 points on a grid over the eroded mask (pixels between
-    # them; 0 uses the query points only).
-    reanchor_grid_stride_px: int = 0
+    # them; 0 uses the query points only): a block 40 px wide has only a
+    # score of corners to track, too few to register it under a hand.
+    reanchor_grid_stride_px: int = 3
     # Stop iterating when an update moves less than this (m + rad).
     reanchor_convergence: float = 1e-4
     # A registration counts when this share of the frame-0 points expected
@@ -244,10 +245,21 @@ class FlowGroundingConfig:
     reanchor_max_gap_frames: int = 16
     # A gap between two registered frames is bridged (the motion
     # interpolated, the frames valid) when the object turned at most this
-    # much and moved at most this much per frame across it: a plausible
-    # carry under the hand, not a jump the switching rule must see.
+    # much and moved at most this much per frame across it (1.3 m/s at 16
+    # fps: a hand's carry), and in every gap frame the segmenter still sees
+    # it where the interpolation puts it (at least reanchor_gap_min_seen of
+    # its moved frame-0 points on its mask dilated by
+    # reanchor_gap_mask_margin_px): a carry under the hand, not a jump or an
+    # object that went through the table, which the switching rule must
+    # see.
     reanchor_gap_max_rotation_deg: float = 30.0
-    reanchor_gap_max_speed_m_per_frame: float = 0.02
+    reanchor_gap_max_speed_m_per_frame: float = 0.08
+    reanchor_gap_min_seen: float = 0.2
+    reanchor_gap_mask_margin_px: int = 15
+    # ... and its mask keeps at least this share of its area in the two
+    # registered frames around the gap (a hand hides part of it; an
+    # object sinking through its support loses most of it).
+    reanchor_gap_min_area_fraction: float = 0.4
 
     # --- hand flow (interop 7.2)
     hand_epsilon: float = 0.9
@@ -1025,6 +1037,17 @@ def reanchor_object_motions(
             starts.append(refined[frame - 1].copy())
         if valid[frame]:
             starts.append(motions[frame].copy())
+        if previous_ok and surface_0 is not None:
+            # Last: the previous registration moved by aligning the
+            # object's surfaces (where it moved fast, the chained tracks
+            # and the velocity are centimetres off).
+            surface_t = _object_surface(object_depth[frame], masks[frame],
+                                        intrinsics)
+            if surface_t is not None:
+                aligned = _surface_aligned_start(refined[frame - 1],
+                                                 surface_0, surface_t)
+                if aligned is not None:
+                    starts.append(aligned)
         if not starts:
             methods.append("failed")
             refined[frame] = refined[frame - 1]
@@ -1051,7 +1074,8 @@ def reanchor_object_motions(
             refined[frame] = motions[frame] if valid[frame] else (
                 refined[frame - 1])
             methods.append("unconfirmed" if valid[frame] else "failed")
-    _bridge_gaps(refined, refined_valid, methods, config)
+    _bridge_gaps(refined, refined_valid, methods, config, masks,
+                 intrinsics, p_C0_points)
     return ReanchoredMotions(refined, refined_valid, num_points, support,
                              residuals, tuple(methods))
 
@@ -1097,7 +1121,9 @@ def _surface_aligned_start(X_held: np.ndarray, surface_0: np.ndarray,
 
 
 def _interpolate_motion(X_a: np.ndarray, X_b: np.ndarray, s: float):
-    """The motion a fraction s of the way from X_a to X_b (slerp)."""
+    """The motion a fraction s of the way from X_a to X_b (slerp, and a
+    straight line: end velocities from single frames are too noisy to
+    bend it usefully)."""
     from scipy.spatial.transform import Rotation
     relative = Rotation.from_matrix(X_a[:3, :3].T @ X_b[:3, :3]).as_rotvec()
     X = np.eye(4)
@@ -1107,18 +1133,25 @@ def _interpolate_motion(X_a: np.ndarray, X_b: np.ndarray, s: float):
 
 
 def _bridge_gaps(motions: np.ndarray, valid: np.ndarray, methods: list,
-                 config: FlowGroundingConfig) -> None:
+                 config: FlowGroundingConfig, masks: np.ndarray,
+                 intrinsics: CameraIntrinsics,
+                 p_C0_points: np.ndarray) -> None:
     """Interpolates the motion across plausible occlusion gaps, in place.
 
     A run of invalid frames between two valid ones, at most
     `reanchor_max_gap_frames` long, across which the object turned at most
     `reanchor_gap_max_rotation_deg` and moved at most
-    `reanchor_gap_max_speed_m_per_frame` per frame, becomes valid and
-    "interpolated". A flip or a jump is not bridged: its frames stay
+    `reanchor_gap_max_speed_m_per_frame` per frame, and in each of whose
+    frames the object's mask is where the interpolation puts it and keeps
+    most of its area (see the config), becomes valid and "interpolated". A flip, a jump or an object
+    that vanishes (through its support) is not bridged: its frames stay
     invalid for the switching rule.
     """
     if config.reanchor_max_gap_frames <= 0:
         return
+    margin = config.reanchor_gap_mask_margin_px
+    kernel = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    height, width = masks.shape[1:3]
     registered = np.flatnonzero(valid)
     for before, after in zip(registered[:-1], registered[1:]):
         gap = int(after - before)
@@ -1131,9 +1164,30 @@ def _bridge_gaps(motions: np.ndarray, valid: np.ndarray, methods: list,
         if (turn > config.reanchor_gap_max_rotation_deg
                 or speed > config.reanchor_gap_max_speed_m_per_frame):
             continue
+        bridged = {}
+        area = 0.5 * (np.count_nonzero(masks[before])
+                      + np.count_nonzero(masks[after]))
         for frame in range(before + 1, after):
-            motions[frame] = _interpolate_motion(
-                X_a, X_b, (frame - before) / gap)
+            if (np.count_nonzero(masks[frame])
+                    < config.reanchor_gap_min_area_fraction * area):
+                bridged = None
+                break
+            X = _interpolate_motion(X_a, X_b, (frame - before) / gap)
+            pixels = np.round(_project(_transform_points(X, p_C0_points),
+                                       intrinsics)).astype(np.int64)
+            inside = ((pixels[:, 0] >= 0) & (pixels[:, 0] < width)
+                      & (pixels[:, 1] >= 0) & (pixels[:, 1] < height))
+            grown = cv2.dilate(masks[frame].astype(np.uint8), kernel) > 0
+            seen = np.count_nonzero(grown[pixels[inside, 1],
+                                          pixels[inside, 0]])
+            if seen < config.reanchor_gap_min_seen * len(p_C0_points):
+                bridged = None
+                break
+            bridged[frame] = X
+        if not bridged:
+            continue
+        for frame, X in bridged.items():
+            motions[frame] = X
             valid[frame] = True
             methods[frame] = "interpolated"
 
