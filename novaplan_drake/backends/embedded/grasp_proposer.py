@@ -369,7 +369,7 @@ class AntipodalGraspProposer:
         for first in unpaired[:config.max_single_view_samples]:
             contacts.append((objects[first], -normals[first], None))
         candidates = []
-        centroid = self._object_centre_F(objects)
+        centroid = self._object_centre_F(objects, normals)
         radius = self._gripper_radius()
         approach_F = self.preferred_approach_F()
         for centre, closing, worst_angle in contacts:
@@ -389,18 +389,35 @@ class AntipodalGraspProposer:
                                          **candidate})
                 for candidate in kept]
 
-    def _object_centre_F(self, objects_F: np.ndarray) -> np.ndarray:
+    def _object_centre_F(self, objects_F: np.ndarray,
+                         normals_F: np.ndarray | None = None) -> np.ndarray:
         """The middle of the object's extent along the world axes.
 
         The box centre (between the 1st and 99th percentiles, to ignore
         stray points) rather than the centroid: a cloud seen from one side
         and above is dense on its top face, which would pull the centroid
-        and so the grasp up towards the top edge.
+        and so the grasp up towards the top edge. Horizontally, where the
+        cloud has an upward-facing top (at least 20 points whose normals are
+        within 25 degrees of up), the centroid of that top instead: a camera
+        that looks down at an angle sees a box's top whole, while the side
+        faces it sees (and the noise of its grazing view of the top) shift
+        the extent's middle by a centimetre, which is the lever gravity
+        has to swing the object about the pads.
         """
         R_WF = self.X_WF.rotation().matrix()
         objects_W = objects_F @ R_WF.T
         low, high = np.percentile(objects_W, [1.0, 99.0], axis=0)
-        return R_WF.T @ (0.5 * (low + high))
+        centre_W = 0.5 * (low + high)
+        if normals_F is not None and len(normals_F) == len(objects_F):
+            up = (normals_F @ R_WF.T)[:, 2] > math.cos(math.radians(25.0))
+            top = objects_W[up]
+            if top.shape[0] >= 20:
+                # The top surface: upward-facing points near the highest.
+                level = np.percentile(top[:, 2], 90)
+                top = top[top[:, 2] >= level - 0.01]
+                if top.shape[0] >= 20:
+                    centre_W[:2] = top[:, :2].mean(axis=0)
+        return R_WF.T @ centre_W
 
     def _gripper_radius(self) -> float:
         """A sphere about the TCP that holds all the gripper's boxes."""

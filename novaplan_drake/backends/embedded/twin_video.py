@@ -117,6 +117,10 @@ class TwinVideoConfig:
     goal_jitter: float = 0.002
     # How many final frames to remember for first-last-frame requests.
     memory_size: int = 256
+    # The placement_error artifact moves the goal this far (m, uniform;
+    # twice the upper bound at the hard severity).
+    placement_error_range_m: list[float] = dc.field(
+        default_factory=lambda: [0.012, 0.03])
 
     def probabilities(self) -> dict:
         if self.severity == "custom":
@@ -463,7 +467,8 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                    - objects[action.track_object].half_extents[2]])
     if "placement_error" in artifacts:
         scale = 2.0 if config.severity == "hard" else 1.0
-        offset = generator.uniform(0.012, 0.03 * scale) * _unit(
+        low, high = config.placement_error_range_m
+        offset = generator.uniform(low, high * scale) * _unit(
             generator.normal(size=2))
         X_WO_goal = RigidTransform(
             X_WO_goal.rotation() @ RotationMatrix.MakeZRotation(
