@@ -230,6 +230,9 @@ class FlowGroundingConfig:
     # them; 0 uses the query points only): a block 40 px wide has only a
     # score of corners to track, too few to register it under a hand.
     reanchor_grid_stride_px: int = 3
+    # ... at most about this many of them (the stride grows on a large
+    # mask: each point costs the registration of every frame).
+    reanchor_grid_max_points: int = 150
     # Stop iterating when an update moves less than this (m + rad).
     reanchor_convergence: float = 1e-4
     # A registration counts when this share of the frame-0 points expected
@@ -1756,8 +1759,10 @@ def _object_flow_stage(video, prompt, intrinsics, masks, object_depth,
                 ) & np.all(np.isfinite(p_C0), axis=1)
     p_C0 = p_C0[visible0]
     if config.reanchor_grid_stride_px > 0:
-        stride = config.reanchor_grid_stride_px
         eroded = erode_masks(masks[:1], config.query_mask_erosion_px)[0]
+        stride = max(config.reanchor_grid_stride_px, int(math.ceil(math.sqrt(
+            np.count_nonzero(eroded)
+            / max(config.reanchor_grid_max_points, 1)))))
         grid = np.zeros_like(eroded)
         grid[::stride, ::stride] = eroded[::stride, ::stride]
         rows, columns = np.nonzero(grid)
