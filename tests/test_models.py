@@ -338,11 +338,16 @@ class TestGripper(unittest.TestCase):
         query = scene.query()
         faces = {}
         for side, sign in (("left", -1), ("right", 1)):
-            geometry = scene.geometry(f"{side}_finger",
-                                      f"robotiq_2f85::{side}_pad")
-            X_WG = query.GetPoseInWorld(geometry)
-            half_depth = scene.inspector.GetShape(geometry).depth() / 2
-            faces[side] = X_WG.multiply([0, sign * half_depth, 0])
+            # The gripping face touches the inner side of the pad's four
+            # contact spheres; its centre is the middle of theirs.
+            points = []
+            for corner in range(4):
+                geometry = scene.geometry(
+                    f"{side}_finger", f"robotiq_2f85::{side}_pad_{corner}")
+                X_WG = query.GetPoseInWorld(geometry)
+                radius = scene.inspector.GetShape(geometry).radius()
+                points.append(X_WG.multiply([0, sign * radius, 0]))
+            faces[side] = np.mean(points, axis=0)
         return faces["left"][1] - faces["right"][1], faces
 
     def test_mass(self):
@@ -425,14 +430,16 @@ class TestGripper(unittest.TestCase):
         self.assertAlmostEqual(right, left, delta=1e-5)
 
     def test_pad_friction(self):
-        """Pads carry mu 0.7 static / 0.6 dynamic."""
+        """Pads carry mu 0.7 static / 0.6 dynamic, on each of the four
+        contact spheres of a pad."""
         for side in ("left", "right"):
-            geometry = self.scene.geometry(f"{side}_finger",
-                                           f"robotiq_2f85::{side}_pad")
-            props = self.scene.inspector.GetProximityProperties(geometry)
-            friction = props.GetProperty("material", "coulomb_friction")
-            self.assertEqual(friction.static_friction(), 0.7)
-            self.assertEqual(friction.dynamic_friction(), 0.6)
+            for corner in range(4):
+                geometry = self.scene.geometry(
+                    f"{side}_finger", f"robotiq_2f85::{side}_pad_{corner}")
+                props = self.scene.inspector.GetProximityProperties(geometry)
+                friction = props.GetProperty("material", "coulomb_friction")
+                self.assertEqual(friction.static_friction(), 0.7)
+                self.assertEqual(friction.dynamic_friction(), 0.6)
 
 
 class TestCameraAndStand(unittest.TestCase):

@@ -126,7 +126,13 @@ face; width across the open fingers 0.1486 (datasheet).
                   z from the housing (-0.0565) to the tip plate (-0.015).
        Pads: MM friction 0.7 static / 0.6 dynamic. Point-contact stiffness
        1e5 N/m: a 20 N grasp of a block sinks each pad ~0.2 mm into it
-       (test_models.py, test_pads_hold_a_block). -->
+       (test_models.py, test_pads_hold_a_block). Each pad's collision is
+       four 3 mm spheres at its corners (16 x 13 mm apart), their surfaces on
+       the gripping face: point contact gives a box pad on a box face one
+       contact point, which resists no torque about the closing axis, so a
+       block held a few millimetres off its centre of mass swung down about
+       the pads like a pendulum; four points give the patch's torsional
+       friction. -->
   <link name="left_finger">
     <inertial>
       <origin xyz="0 0.016 -0.012" rpy="0 0 0"/>
@@ -148,9 +154,42 @@ face; width across the open fingers 0.1486 (datasheet).
       <geometry><box size="0.022 0.0198 0.0415"/></geometry>
       <material name="robotiq_metal"/>
     </visual>
-    <collision name="left_pad">
-      <origin xyz="0 0.004 0" rpy="0 0 0"/>
-      <geometry><box size="0.022 0.008 0.01875"/></geometry>
+    <collision name="left_pad_0">
+      <origin xyz="-0.008 0.003 -0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_pad_1">
+      <origin xyz="-0.008 0.003 0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_pad_2">
+      <origin xyz="0.008 0.003 -0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_pad_3">
+      <origin xyz="0.008 0.003 0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
       <drake:proximity_properties>
         <drake:mu_static value="0.7"/>
         <drake:mu_dynamic value="0.6"/>
@@ -204,9 +243,42 @@ face; width across the open fingers 0.1486 (datasheet).
       <geometry><box size="0.022 0.0198 0.0415"/></geometry>
       <material name="robotiq_metal"/>
     </visual>
-    <collision name="right_pad">
-      <origin xyz="0 -0.004 0" rpy="0 0 0"/>
-      <geometry><box size="0.022 0.008 0.01875"/></geometry>
+    <collision name="right_pad_0">
+      <origin xyz="-0.008 -0.003 -0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_pad_1">
+      <origin xyz="-0.008 -0.003 0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_pad_2">
+      <origin xyz="0.008 -0.003 -0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
+      <drake:proximity_properties>
+        <drake:mu_static value="0.7"/>
+        <drake:mu_dynamic value="0.6"/>
+        <drake:point_contact_stiffness value="1e5"/>
+        <drake:hunt_crossley_dissipation value="10"/>
+        <drake:relaxation_time value="0.01"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_pad_3">
+      <origin xyz="0.008 -0.003 0.0065" rpy="0 0 0"/>
+      <geometry><sphere radius="0.003"/></geometry>
       <drake:proximity_properties>
         <drake:mu_static value="0.7"/>
         <drake:mu_dynamic value="0.6"/>
