@@ -171,7 +171,8 @@ class TestTransitPlanning(TransitTestCase):
         """Sampled speed and acceleration stay within the FR3's limits."""
         self.collision_model.set_obstacle_boxes([POST])
         config = TransitConfig(velocity_fraction=0.8,
-                               acceleration_fraction=0.8)
+                               acceleration_fraction=0.8,
+                               max_tcp_angular_speed=100.0)
         plan = plan_transit_to_configuration(
             self.model, self.collision_model, swing(-1.2), swing(1.2), 0.085,
             config)
@@ -204,6 +205,30 @@ class TestTransitPlanning(TransitTestCase):
             trajectory.velocity(trajectory.duration), 0.0)
         np.testing.assert_allclose(trajectory.position(trajectory.duration),
                                    plan.waypoints[-1])
+
+    def test_tcp_angular_speed_is_bounded(self):
+        """The sum of the joint speeds (a bound on the TCP's angular
+        speed) stays within max_tcp_angular_speed, and the TCP's angular
+        speed computed with the arm model does too."""
+        self.collision_model.set_obstacle_boxes([POST])
+        config = TransitConfig(velocity_fraction=0.8,
+                               acceleration_fraction=0.8,
+                               max_tcp_angular_speed=1.5)
+        plan = plan_transit_to_configuration(
+            self.model, self.collision_model, swing(-1.2), swing(1.2), 0.085,
+            config)
+        self.assertTrue(plan.success, plan.reason)
+        trajectory = plan.trajectory
+        times = np.linspace(0.0, trajectory.duration, 400)
+        sums = [np.abs(trajectory.velocity(t)).sum() for t in times]
+        self.assertLessEqual(max(sums), 1.5 * 1.001)
+        self.assertGreater(max(sums), 1.4)  # binding, not lazy
+        # Without the bound the same path turns the TCP faster.
+        fast = time_parameterize_path(plan.waypoints, *transit_limits(
+            self.model, config))
+        self.assertGreater(max(np.abs(fast.velocity(t)).sum()
+                               for t in np.linspace(0, fast.duration, 400)),
+                           1.6)
 
     def test_segment_timing_is_limit_bound(self):
         """A single segment takes exactly the time its binding limit sets."""

@@ -147,6 +147,11 @@ class TransitConfig:
     velocity_fraction: float = 0.5
     acceleration_fraction: float = 0.5
     jerk_fraction: float = 0.5
+    # The TCP's angular speed is at most the sum of the joint speeds (each
+    # joint adds its own axis' rotation): the timing keeps that sum within
+    # this (rad/s; the safety filter refuses a TCP above 2.5 rad/s, and
+    # joint-wise limits alone let a wrist turn reach that).
+    max_tcp_angular_speed: float = 2.0
     # The shortest segment duration, s (keeps tiny edges well-posed).
     min_segment_duration: float = 0.05
     # The posture tried as the second IK seed.
@@ -804,13 +809,16 @@ class RestToRestJointTrajectory:
 
 
 def time_parameterize_path(waypoints, velocity_limits, acceleration_limits,
-                           jerk_limits, min_segment_duration: float = 0.05
+                           jerk_limits, min_segment_duration: float = 0.05,
+                           max_speed_sum: float | None = None
                            ) -> RestToRestJointTrajectory:
     """The fastest rest-to-rest minimum-jerk timing within the limits.
 
     Each segment takes the shortest T for which every joint's peak speed
     (1.875 |dq| / T), acceleration (5.77 |dq| / T^2) and jerk
-    (60 |dq| / T^3) stay within its limit.
+    (60 |dq| / T^3) stay within its limit, and, with `max_speed_sum`, the
+    sum of the joints' peak speeds (a bound on the TCP's angular speed)
+    stays within that.
     """
     waypoints = np.asarray(waypoints, dtype=float)
     velocity_limits = np.asarray(velocity_limits, dtype=float)
@@ -825,6 +833,9 @@ def time_parameterize_path(waypoints, velocity_limits, acceleration_limits,
             float(np.max(np.sqrt(_PEAK_ACCELERATION * delta
                                  / acceleration_limits))),
             float(np.max(np.cbrt(_PEAK_JERK * delta / jerk_limits))))
+        if max_speed_sum is not None:
+            period = max(period, _PEAK_SPEED * float(delta.sum())
+                         / max_speed_sum)
         breaks.append(breaks[-1] + period)
     return RestToRestJointTrajectory(waypoints=waypoints,
                                      breaks=np.asarray(breaks))
@@ -939,7 +950,8 @@ def plan_transit_to_configuration(
         def duration(waypoints):
             return time_parameterize_path(
                 waypoints, *limits,
-                min_segment_duration=config.min_segment_duration).duration
+                min_segment_duration=config.min_segment_duration,
+                max_speed_sum=config.max_tcp_angular_speed).duration
 
         waypoints = (shortcut_path(collision_model, path.waypoints,
                                    gripper_opening,
@@ -950,7 +962,8 @@ def plan_transit_to_configuration(
         started = time.perf_counter()
         trajectory = time_parameterize_path(
             waypoints, *limits,
-            min_segment_duration=config.min_segment_duration)
+            min_segment_duration=config.min_segment_duration,
+            max_speed_sum=config.max_tcp_angular_speed)
         timings["parameterization"] = time.perf_counter() - started
         # The timed trajectory lies exactly on these edges: check them all
         # once more, as the last word before anything moves.
