@@ -529,8 +529,13 @@ class EmbeddedVlm:
         if before is not None:
             moved = float(np.linalg.norm(after.position_W
                                          - before.position_W))
+            # "Did not move" only where it is not at the goal now: a small
+            # correction (a poke of a centimetre) moves it less than
+            # no_change_m and is still a success.
             if moved < c.no_change_m and float(np.linalg.norm(
-                    before.xy - aim_xy)) > c.success_tolerance_m:
+                    before.xy - aim_xy)) > c.success_tolerance_m and float(
+                    np.linalg.norm(after.xy - aim_xy)) > \
+                    c.success_tolerance_m:
                 if disturbed:
                     others = ", ".join(f"the {display_name(o)} by "
                                        f"{100 * d:.1f} cm"
@@ -555,8 +560,11 @@ class EmbeddedVlm:
                     f"the {name} rests {100 * level:.1f} cm higher than in "
                     f"the target: {where}")
         turned = None
-        if aim is not None and np.isfinite(after.yaw) and np.isfinite(
-                aim.yaw):
+        # The yaw is judged against the target image, except for a block on
+        # a block: "on the red block" fixes no yaw, and the imagined one is
+        # incidental (a corrective poke turns a block as it slides it).
+        if centred is None and aim is not None and np.isfinite(
+                after.yaw) and np.isfinite(aim.yaw):
             period = math.pi / 2
             turned = abs(math.remainder(after.yaw - aim.yaw, period))
         if error <= c.success_tolerance_m:
