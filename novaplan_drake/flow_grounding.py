@@ -95,6 +95,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from novaplan_drake.backends.embedded.point_tracker import (
     select_query_points,
@@ -386,6 +387,16 @@ class FlowGroundingConfig:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_max_gap_frames must be >= 0, "
                 f"got {self.reanchor_max_gap_frames}")
+        for name in ("reanchor_gap_min_seen",
+                     "reanchor_gap_min_area_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"FlowGroundingConfig.{name} must be in "
+                                 f"[0, 1], got {getattr(self, name)}")
+        for name in ("reanchor_gap_mask_margin_px", "reanchor_grid_stride_px",
+                     "reanchor_grid_max_points"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
         if self.reanchor_window_px < 3 or self.reanchor_window_px % 2 == 0:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_window_px must be odd and "
@@ -1016,47 +1027,51 @@ def reanchor_object_motions(
         # Starts, best first: the previous registration carried by the
         # flow's own step; by its velocity; held still; the flow's fit.
         previous_ok = refined_valid[frame - 1]
+        # Starts are made only when the ones before them fail to register
+        # (the surface alignment is an ICP: most frames never need it).
+        def aligned_from(X_from, frame=frame):
+            """X_from moved by aligning the object's visible surfaces."""
+            if surface_0 is None:
+                return None
+            surface_t = _object_surface(object_depth[frame], masks[frame],
+                                        intrinsics)
+            if surface_t is None:
+                return None
+            return _surface_aligned_start(X_from, surface_0, surface_t)
+
         starts = []
         if (not previous_ok and frame - last_registered
                 <= config.reanchor_max_gap_frames):
             # After an occlusion gap the chained tracks are gone: start
-            # again from the last registered motion, held, and moved so
-            # the object's points are centred on what the frame shows.
+            # again from the last registered motion, moved so the object's
+            # surfaces align, or held.
             held = refined[last_registered]
-            surface_t = _object_surface(object_depth[frame], masks[frame],
-                                        intrinsics)
-            if surface_0 is not None and surface_t is not None:
-                aligned = _surface_aligned_start(held, surface_0, surface_t)
-                if aligned is not None:
-                    starts.append(aligned)
-            starts.append(held.copy())
+            starts.append(lambda held=held: aligned_from(held))
+            starts.append(lambda held=held: held.copy())
         if valid[frame] and valid[frame - 1] and previous_ok:
-            starts.append(refined[frame - 1] @ inverse_rigid(
+            starts.append(lambda: refined[frame - 1] @ inverse_rigid(
                 motions[frame - 1]) @ motions[frame])
         if previous_ok:
             if frame >= 2 and refined_valid[frame - 2]:
-                starts.append(refined[frame - 1] @ inverse_rigid(
+                starts.append(lambda: refined[frame - 1] @ inverse_rigid(
                     refined[frame - 2]) @ refined[frame - 1])
-            starts.append(refined[frame - 1].copy())
+            starts.append(lambda: refined[frame - 1].copy())
         if valid[frame]:
-            starts.append(motions[frame].copy())
-        if previous_ok and surface_0 is not None:
+            starts.append(lambda: motions[frame].copy())
+        if previous_ok:
             # Last: the previous registration moved by aligning the
             # object's surfaces (where it moved fast, the chained tracks
             # and the velocity are centimetres off).
-            surface_t = _object_surface(object_depth[frame], masks[frame],
-                                        intrinsics)
-            if surface_t is not None:
-                aligned = _surface_aligned_start(refined[frame - 1],
-                                                 surface_0, surface_t)
-                if aligned is not None:
-                    starts.append(aligned)
+            starts.append(lambda: aligned_from(refined[frame - 1]))
         if not starts:
             methods.append("failed")
             refined[frame] = refined[frame - 1]
             continue
         answer = None
-        for start in starts:
+        for make_start in starts:
+            start = make_start()
+            if start is None:
+                continue
             answer = registration.register(frame, start)
             if answer is not None:
                 break
@@ -1127,7 +1142,6 @@ def _interpolate_motion(X_a: np.ndarray, X_b: np.ndarray, s: float):
     """The motion a fraction s of the way from X_a to X_b (slerp, and a
     straight line: end velocities from single frames are too noisy to
     bend it usefully)."""
-    from scipy.spatial.transform import Rotation
     relative = Rotation.from_matrix(X_a[:3, :3].T @ X_b[:3, :3]).as_rotvec()
     X = np.eye(4)
     X[:3, :3] = X_a[:3, :3] @ Rotation.from_rotvec(s * relative).as_matrix()

@@ -456,6 +456,10 @@ def test_bad_config_names_the_field():
         FlowGroundingConfig(compute_hand_flow="sometimes")
     with pytest.raises(ValueError, match="time_scale"):
         FlowGroundingConfig(time_scale=0.0)
+    with pytest.raises(ValueError, match="reanchor_gap_min_seen"):
+        FlowGroundingConfig(reanchor_gap_min_seen=1.5)
+    with pytest.raises(ValueError, match="reanchor_grid_max_points"):
+        FlowGroundingConfig(reanchor_grid_max_points=-1)
 
 
 # ---------------------------------------------------------------------------
