@@ -230,6 +230,13 @@ class TestTransitPlanning(TransitTestCase):
                                for t in np.linspace(0, fast.duration, 400)),
                            1.6)
 
+    def test_bad_tcp_angular_speed_is_named(self):
+        """A non-positive TCP angular speed bound is refused by name."""
+        waypoints = np.array([np.zeros(7), np.r_[1.0, np.zeros(6)]])
+        with self.assertRaisesRegex(ValueError, "max_tcp_angular_speed"):
+            time_parameterize_path(waypoints, np.ones(7), np.ones(7),
+                                   np.ones(7), max_speed_sum=0.0)
+
     def test_segment_timing_is_limit_bound(self):
         """A single segment takes exactly the time its binding limit sets."""
         waypoints = np.array([np.zeros(7), np.r_[2.0, np.zeros(6)]])

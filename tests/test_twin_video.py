@@ -157,6 +157,14 @@ class TestPlans(TwinFixture):
         with self.assertRaisesRegex(ValueError, "severity"):
             TwinVideoGenerator([], self.source,
                                TwinVideoConfig(severity="medium"))
+        with self.assertRaisesRegex(ValueError, "placement_error_range_m"):
+            TwinVideoConfig(placement_error_range_m=[0.03, 0.01])
+        # A scenario file sets fields after construction: the generator
+        # checks again.
+        config = TwinVideoConfig()
+        config.placement_error_range_m = [0.01]
+        with self.assertRaisesRegex(ValueError, "placement_error_range_m"):
+            TwinVideoGenerator([], self.source, config)
 
 
 class TestRendering(TwinFixture):

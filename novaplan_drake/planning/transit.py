@@ -820,6 +820,11 @@ def time_parameterize_path(waypoints, velocity_limits, acceleration_limits,
     sum of the joints' peak speeds (a bound on the TCP's angular speed)
     stays within that.
     """
+    if max_speed_sum is not None and not max_speed_sum > 0:
+        raise ValueError(f"time_parameterize_path: max_speed_sum (the TCP "
+                         f"angular speed bound, TransitConfig."
+                         f"max_tcp_angular_speed) must be > 0, got "
+                         f"{max_speed_sum}")
     waypoints = np.asarray(waypoints, dtype=float)
     velocity_limits = np.asarray(velocity_limits, dtype=float)
     acceleration_limits = np.asarray(acceleration_limits, dtype=float)

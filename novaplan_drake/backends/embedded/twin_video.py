@@ -122,6 +122,19 @@ class TwinVideoConfig:
     placement_error_range_m: list[float] = dc.field(
         default_factory=lambda: [0.012, 0.03])
 
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field (a scenario file sets the
+        fields after construction: the generator validates again)."""
+        bounds = list(self.placement_error_range_m)
+        if len(bounds) != 2 or not 0.0 <= bounds[0] <= bounds[1]:
+            raise ValueError(
+                f"TwinVideoConfig.placement_error_range_m must be [low, high] "
+                f"with 0 <= low <= high (metres), got "
+                f"{self.placement_error_range_m}")
+
     def probabilities(self) -> dict:
         if self.severity == "custom":
             unknown = set(self.artifact_probabilities) - set(ARTIFACTS)
@@ -731,6 +744,7 @@ class TwinVideoGenerator:
 
     def __init__(self, directives, snapshot_source,
                  config: TwinVideoConfig = TwinVideoConfig()):
+        config.validate()
         config.probabilities()  # validates the severity now
         self._directives = list(directives)
         self._snapshot_source = snapshot_source
