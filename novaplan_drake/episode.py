@@ -82,6 +82,8 @@ class Episode:
     snapshot_source: PlantSnapshotSource
     task: object
     scenario: Scenario
+    # The video backend the planner imagines with.
+    video: object = None
 
 
 def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
@@ -165,7 +167,7 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
     return Episode(diagram=diagram, station=station, planner=planner,
                    grounding=grounding, motion_stack=motion,
                    snapshot_source=snapshot_source, task=task,
-                   scenario=scenario)
+                   scenario=scenario, video=video)
 
 
 def run_episode(*, task_name: str = "stacking", method: str = "novaplan",

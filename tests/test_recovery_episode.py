@@ -49,14 +49,14 @@ class TestPokeRecovery(unittest.TestCase):
                                    execution_candidates=2, num_candidates=1))
         # The forced artifact is for the step's own rollouts only: once they
         # are made, the twin imagines cleanly again (the recovery's poke).
-        video = episode.planner._video
+        video = episode.video
         generate = video.generate
         artifacts = []
 
         def generate_then_clean(*args, **kwargs):
             videos = generate(*args, **kwargs)
             artifacts.append([v.metadata["artifacts"] for v in videos])
-            video._config.severity = "clean"
+            video.config.severity = "clean"
             return videos
 
         video.generate = generate_then_clean
