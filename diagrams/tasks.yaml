@@ -140,7 +140,7 @@ Search:
 Assembly:
   directives: &assembly_directives
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: board_red
       file: package://novaplan_models/scene/board_red.sdf
@@ -163,6 +163,8 @@ Assembly:
       default_free_body_pose: {peg_green: {translation: [0.42, 0.15, 0.0]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # The assembly's recovery variant: the same scene, but the task starts the
 # yellow (round) peg jammed, tilted ~18 degrees in the mouth of its hole.
@@ -170,12 +172,14 @@ AssemblyJammed:
   directives: *assembly_directives
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaFlow's mug hanging: the red mug onto the arm of the blue rack.
 HangMug:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: mug_red
       file: package://novaplan_models/scene/mug_red.sdf
@@ -186,13 +190,15 @@ HangMug:
       default_free_body_pose: {rack_blue: {translation: [0.62, 0.12, 0.0]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaFlow's (yellow) block insertion: through the square hole in the lid
 # of the purple shape-sorter box.
 Insertion:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: block_yellow
       file: package://novaplan_models/scene/block_yellow.sdf
@@ -203,12 +209,14 @@ Insertion:
       default_free_body_pose: {box_purple: {translation: [0.62, 0.08, 0.0]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaFlow's cup on saucer.
 CupSaucer:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: cup_green
       file: package://novaplan_models/scene/cup_green.sdf
@@ -219,6 +227,8 @@ CupSaucer:
       default_free_body_pose: {saucer_yellow: {translation: [0.6, 0.1, 0.0]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaFlow's drawer opening: pull the right drawer of the cabinet open (the
 # cabinet of Search, with a distractor block on its top).
@@ -247,7 +257,7 @@ OpenDrawer:
 WaterPlant:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: can_blue
       file: package://novaplan_models/scene/can_blue.sdf
@@ -258,3 +268,5 @@ WaterPlant:
       default_free_body_pose: {plant: {translation: [0.62, 0.1, 0.0]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}

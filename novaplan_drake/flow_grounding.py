@@ -311,6 +311,9 @@ class FlowGroundingConfig:
     object_exclusion_m: float = 0.01
     # Colliding scene points tolerated (sensor noise).
     max_colliding_points: int = 5
+    # The carry sweep (carry_obstacles): scene points within this of the
+    # object's final cloud, or under it, are what it is set on, m.
+    carry_exclusion_m: float = 0.005
     # Scene cloud voxel size, m.
     scene_voxel_m: float = 0.005
 
@@ -393,7 +396,7 @@ class FlowGroundingConfig:
                 raise ValueError(f"FlowGroundingConfig.{name} must be in "
                                  f"[0, 1], got {getattr(self, name)}")
         for name in ("reanchor_gap_mask_margin_px", "reanchor_grid_stride_px",
-                     "reanchor_grid_max_points"):
+                     "reanchor_grid_max_points", "carry_exclusion_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
@@ -1473,6 +1476,60 @@ def check_grasp_along_path(X_OE: RigidTransform, X_WO_path, width: float,
                                support_height, config, arm_model, collide)
 
 
+def carry_obstacles(object_points_W: np.ndarray, obstacles_W: np.ndarray,
+                    X_WO_start: RigidTransform, X_WO_end: RigidTransform,
+                    config: FlowGroundingConfig) -> np.ndarray:
+    """The obstacles the gripper must also miss while it carries the object
+    to where the path ends.
+
+    The observed obstacles, less what the object is set down on or into
+    at the end of the path: the points under the object's final footprint
+    (up to a few mm above its final bottom) and those within
+    `carry_exclusion_m` of its final cloud (a rack's arm through a handle,
+    a bin's floor). What is left beside the object at its goal (a bin's
+    walls, the rack's arm beside a mug) the fingers must not sweep through.
+    """
+    if obstacles_W.shape[0] == 0 or object_points_W.shape[0] == 0:
+        return obstacles_W
+    X_end_start = X_WO_end.multiply(X_WO_start.inverse())
+    final_W = X_end_start.multiply(object_points_W.T).T
+    centre = np.median(final_W[:, :2], axis=0)
+    footprint = float(np.max(np.linalg.norm(final_W[:, :2] - centre,
+                                            axis=1)))
+    under = ((np.linalg.norm(obstacles_W[:, :2] - centre, axis=1)
+              <= footprint + config.carry_exclusion_m)
+             & (obstacles_W[:, 2] <= np.min(final_W[:, 2])
+                + config.carry_exclusion_m))
+    distance, _ = cKDTree(final_W).query(obstacles_W, k=1)
+    return obstacles_W[~under & (distance > config.carry_exclusion_m)]
+
+
+def check_carry_collisions(X_OE: RigidTransform, X_WO_path, width: float,
+                           carry_tree, carry_points_W,
+                           config: FlowGroundingConfig) -> str:
+    """'' when the closed gripper misses `carry_points_W` (see
+    carry_obstacles) at every carried pose away from the start, else why.
+    """
+    if carry_tree is None:
+        return ""
+    radius = float(np.linalg.norm([
+        config.palm_behind_tcp_m + config.wrist_clearance_m,
+        width / 2 + config.finger_thickness_m, config.palm_half_width_x_m]))
+    for k, X_WO in enumerate(X_WO_path[1:], start=1):
+        if np.linalg.norm(X_WO.translation()
+                          - X_WO_path[0].translation()) < 0.03:
+            continue  # the first check covered it, against everything
+        X_WE = X_WO.multiply(X_OE)
+        nearby = carry_tree.query_ball_point(X_WE.translation(), radius)
+        if nearby:
+            points_E = X_WE.inverse().multiply(carry_points_W[nearby].T).T
+            count = count_points_in_gripper(points_E, width, config)
+            if count > config.max_colliding_points:
+                return (f"carried pose {k}: the gripper sweeps through "
+                        f"{count} scene points")
+    return ""
+
+
 def observation_object_cloud(observation: Observation,
                              object_mask_video: np.ndarray) -> np.ndarray:
     """The track object's points in the world, from the REAL depth.
@@ -1533,8 +1590,18 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     else:
         obstacles = scene_points_W
     obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
+    carry_points = carry_obstacles(object_points_W, obstacles, X_WO0,
+                                   X_WO_path[-1], config)
+    carry_tree = cKDTree(carry_points) if carry_points.shape[0] else None
     rejections = []
     half_turn = RigidTransform(RotationMatrix.MakeZRotation(math.pi))
+    # The geometric checks first, for every candidate (they are cheap);
+    # then inverse kinematics, in order of preference: the grasps whose
+    # closed fingers also miss what the object is brought beside at its
+    # goal (check_carry_collisions), then the others. The sweep prefers,
+    # never rejects: its obstacles are the ones seen before the object
+    # moved, which the video may move out of the way.
+    clean, swept = [], []
     checked = 0
     for index, candidate in enumerate(candidates):
         width = float(candidate.opening if candidate.opening is not None
@@ -1546,14 +1613,32 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
             checked += 1
             why = check_grasp_along_path(
                 X_OE, X_WO_path, width, pregrasp, obstacle_tree, obstacles,
-                support, config, arm_model)
-            if not why:
-                return GraspChoice(
-                    True, "", X_OE=X_OE, width=width,
-                    pregrasp_opening=pregrasp, score=float(candidate.score),
-                    candidates_checked=checked,
-                    rejections=tuple(rejections))
+                support, config, arm_model=None)
+            if why:
+                rejections.append(f"grasp {index}: {why}")
+                continue
+            sweep = check_carry_collisions(X_OE, X_WO_path, width,
+                                           carry_tree, carry_points, config)
+            if sweep:
+                rejections.append(f"grasp {index}: passed over: {sweep}")
+            (swept if sweep else clean).append(
+                (index, candidate, X_OE, width, pregrasp, sweep))
+    for index, candidate, X_OE, width, pregrasp, sweep in clean + swept:
+        why = "" if arm_model is None else check_grasp_along_path(
+            X_OE, X_WO_path, width, pregrasp, None, obstacles, support,
+            config, arm_model)
+        if why:
             rejections.append(f"grasp {index}: {why}")
+            continue
+        return GraspChoice(
+            True, (f"no grasp's closed fingers miss everything along the "
+                   f"carry ({sweep}); the first otherwise valid one"
+                   if sweep else ""),
+            X_OE=X_OE, width=width, pregrasp_opening=pregrasp,
+            score=float(candidate.score), candidates_checked=checked,
+            rejections=tuple(rejections))
+    if not rejections:
+        rejections.append("no candidate")
     return GraspChoice(
         False, f"no reachable, collision-free grasp along the object path "
                f"({len(candidates)} candidates; first: {rejections[0]})",

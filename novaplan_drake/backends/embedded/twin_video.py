@@ -236,6 +236,16 @@ class SceneObject:
     lower_O: np.ndarray  # bounding box in the object frame
     upper_O: np.ndarray
     movable: bool = True  # a free body (welded objects are targets only)
+    # The model's named frames (a rack's arm_root/arm_tip, a mug's
+    # handle_opening), as poses in the object frame.
+    frames_O: dict = dc.field(default_factory=dict)
+
+    def frame_W(self, name: str) -> np.ndarray:
+        """The world position of one of the object's named frames."""
+        if name not in self.frames_O:
+            raise ValueError(f"object {self.name!r} has no frame {name!r} "
+                             f"(frames: {sorted(self.frames_O)})")
+        return self.X_WO @ self.frames_O[name].translation()
 
     @property
     def half_extents(self) -> np.ndarray:
@@ -299,6 +309,56 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
+# Hanging: where along a rack's arm (from its root, as a fraction of the
+# arm) the handle goes, and how far above the arm's axis the handle
+# opening's middle is left when the hand lets go (the mug then drops a few
+# millimetres until the opening's top bar rests on the arm).
+HANG_ALONG_ARM = 0.55
+HANG_DROP = 0.01
+# How far beyond the arm's tip the handle lines up before it slides on.
+HANG_LEAD_IN = 0.05
+# The fraction of a hang's carry spent reaching the lead-in pose.
+HANG_CARRY_SPLIT = 0.65
+
+
+def is_hang(action: Action, objects: dict) -> bool:
+    """Whether the action hangs a handled object on a target's arm."""
+    target = objects.get(action.target)
+    obj = objects.get(action.track_object)
+    return (action.verb == "hang" and target is not None and obj is not None
+            and {"arm_root", "arm_tip"} <= set(target.frames_O)
+            and "handle_opening" in obj.frames_O)
+
+
+def hang_goal_and_lead_in(obj: SceneObject, target: SceneObject):
+    """(goal, lead-in) poses of a handled object hung on the target's arm.
+
+    The object turns about z so that its x axis (across the handle) runs
+    along the arm; of the two such yaws the one nearer its current yaw. At
+    the goal the arm passes through the handle opening, HANG_DROP below the
+    opening's middle; the lead-in pose is the goal moved along the arm to
+    HANG_LEAD_IN beyond the tip, from where the handle slides on.
+    """
+    p_W_root, p_W_tip = target.frame_W("arm_root"), target.frame_W("arm_tip")
+    along = p_W_tip - p_W_root
+    arm_length = float(np.linalg.norm(along[:2]))
+    if arm_length < 1e-6:
+        raise ValueError(f"the arm of {target.name!r} is vertical; the twin "
+                         f"hangs only on horizontal arms")
+    u = np.append(along[:2] / arm_length, 0.0)
+    arm_yaw = float(np.arctan2(u[1], u[0]))
+    current_yaw = RollPitchYaw(obj.X_WO.rotation()).yaw_angle()
+    yaw = min((arm_yaw, arm_yaw + np.pi), key=lambda candidate: abs(
+        np.angle(np.exp(1j * (candidate - current_yaw)))))
+    R_goal = RotationMatrix.MakeZRotation(yaw)
+    p_W_hang = p_W_root + HANG_ALONG_ARM * along
+    p_O_opening = obj.frames_O["handle_opening"].translation()
+    p_goal = p_W_hang - R_goal @ p_O_opening + [0, 0, -HANG_DROP]
+    lead = (1.0 - HANG_ALONG_ARM) * arm_length + HANG_LEAD_IN
+    return (RigidTransform(R_goal, p_goal),
+            RigidTransform(R_goal, p_goal + lead * u))
+
+
 def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
     """Where the action puts the moved object (its frame's pose)."""
     obj = objects[moved]
@@ -306,6 +366,8 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
         raise ValueError(f"Action.target {action.target!r} is not an object "
                          f"of the scene (known: {sorted(objects)})")
     target = objects.get(action.target)
+    if is_hang(action, objects) and moved == action.track_object:
+        return hang_goal_and_lead_in(obj, target)[0]
     relation = action.relation or ("on" if target is not None else "")
     # Keep the object's orientation: the hand carries it without turning it
     # (a placement is judged by position; a turn would only add the
@@ -518,6 +580,18 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         lift = config.lift_height * generator.uniform(0.8, 1.2)
     if "implausible_motion" in artifacts:
         lift = -0.6 * config.lift_height  # through the table
+    # A hang slides the handle onto the arm from beyond its tip: the carry
+    # goes to a lead-in pose first (the goal moved along the arm).
+    X_WO_lead_in = None
+    if (not pushing and moved == action.track_object
+            and is_hang(action, objects)):
+        # The offset, not the pose: it keeps what the goal drew (jitter,
+        # a placement error).
+        X_WO_hung, X_WO_hang_lead_in = hang_goal_and_lead_in(
+            obj, objects[action.target])
+        X_WO_lead_in = RigidTransform(
+            X_WO_goal.rotation(), X_WO_goal.translation()
+            + X_WO_hang_lead_in.translation() - X_WO_hung.translation())
     X_HO = X_WH_contact.inverse() @ obj.X_WO
     X_WH_goal = X_WO_goal @ X_HO.inverse()
     # Approach from above and behind the grasp, outside the object.
@@ -555,7 +629,17 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
             object_pose = obj.X_WO
         elif k <= carry_end:
             s = _min_jerk((k - close_end) / (carry_end - close_end))
-            object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
+            if X_WO_lead_in is None:
+                object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
+            elif s < HANG_CARRY_SPLIT:
+                # Up and over to the lead-in, ending level (no lift bump
+                # at the arm), then along the arm.
+                object_pose = _interpolate(obj.X_WO, X_WO_lead_in,
+                                           s / HANG_CARRY_SPLIT)
+            else:
+                object_pose = _interpolate(
+                    X_WO_lead_in, X_WO_goal,
+                    (s - HANG_CARRY_SPLIT) / (1 - HANG_CARRY_SPLIT))
             if "implausible_motion" in artifacts:
                 spin = RotationMatrix.MakeZRotation(
                     2.2 * np.sin(np.pi * s))
@@ -623,6 +707,18 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
 # ----- rendering ----------------------------------------------------------
 
 
+def _named_frames(plant, instance, body) -> dict:
+    """The model's own frames on `body` (not its body or model frames), as
+    poses in the body frame."""
+    frames = {}
+    for index in plant.GetFrameIndices(instance):
+        frame = plant.get_frame(index)
+        if (frame.body().index() == body.index() and not frame.is_body_frame()
+                and not frame.name().startswith("__")):
+            frames[frame.name()] = frame.GetFixedPoseInBodyFrame()
+    return frames
+
+
 class TwinScene:
     """The twin plant, scene graph and a camera, posed and rendered."""
 
@@ -656,6 +752,7 @@ class TwinScene:
         self._far_away = RigidTransform([0.0, 0.0, -50.0])
         inspector = scene_graph.model_inspector()
         self.objects_geometry = {}
+        self.objects_frames = {}
         for index in range(plant.num_model_instances()):
             instance = ModelInstanceIndex(index)
             name = plant.GetModelInstanceName(instance)
@@ -669,6 +766,8 @@ class TwinScene:
                 body = plant.get_body(bodies[0])
                 self.objects_geometry[name] = (body, *body_bounding_box(
                     plant, inspector, body))
+                self.objects_frames[name] = _named_frames(plant, instance,
+                                                          body)
         # Labels: Drake's MultibodyPlant labels each body by its index.
         self.label_names = {}
         for index in range(plant.num_bodies()):
@@ -691,7 +790,7 @@ class TwinScene:
         for name, (body, lower, upper) in self.objects_geometry.items():
             result[name] = SceneObject(name, self.plant.EvalBodyPoseInWorld(
                 self.plant_context, body), lower, upper,
-                body.is_floating_base_body())
+                body.is_floating_base_body(), self.objects_frames[name])
         return result
 
     def set_object_pose(self, name: str, X_WO: RigidTransform):

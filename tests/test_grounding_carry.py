@@ -1,0 +1,142 @@
+"""The grasp choice looks at the whole carry: of the grasps that work, the
+one whose closed fingers miss what the object is brought beside wins.
+
+A 5 cm cube is carried 20 cm along world y and set down beside a wall (a
+rack's post, a bin's side); the fingers of a grasp closing along world x
+would sweep through the wall at the goal, those of one closing along y
+would not. Known answers, no renderer.
+"""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RotationMatrix
+
+from novaplan_drake.backends.protocols import GraspCandidate
+from novaplan_drake.flow_grounding import (
+    FlowGroundingConfig, carry_obstacles, check_carry_collisions,
+    select_grasp)
+
+HALF = 0.025
+START = np.array([0.5, 0.0, HALF])
+GOAL = np.array([0.5, 0.2, HALF])
+# TCP frames E (z: approach, down; y: the fingers' closing direction).
+CLOSE_ALONG_Y = RotationMatrix(np.column_stack(
+    [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]))
+CLOSE_ALONG_X = RotationMatrix.MakeZRotation(np.pi / 2) @ CLOSE_ALONG_Y
+
+
+def _grid(x, y, z):
+    return np.array(np.meshgrid(x, y, z, indexing="ij")).reshape(3, -1).T
+
+
+def _cube_points(centre):
+    face = np.linspace(-HALF, HALF, 11)
+    points = np.vstack([_grid(face, face, [HALF]),
+                        _grid([-HALF, HALF], face, face),
+                        _grid(face, [-HALF, HALF], face)])
+    return points + centre
+
+
+def _table():
+    return _grid(np.arange(0.35, 0.651, 0.005),
+                 np.arange(-0.1, 0.301, 0.005), [0.0])
+
+
+def _wall_beside_goal_in_x():
+    # 2 cm beyond the cube's +x face at the goal, 6 cm long in y.
+    return _grid([GOAL[0] + 0.045], np.arange(0.17, 0.231, 0.005),
+                 np.arange(0.005, 0.15, 0.005))
+
+
+def _wall_beside_goal_in_y():
+    return _grid(np.arange(0.47, 0.531, 0.005), [GOAL[1] + 0.045],
+                 np.arange(0.005, 0.15, 0.005))
+
+
+def _path():
+    # Lift, carry level, set down.
+    poses = [RigidTransform(START)]
+    for s in np.linspace(0, 1, 6)[1:]:
+        poses.append(RigidTransform(START + [0, 0, 0.06 * s]))
+    for s in np.linspace(0, 1, 12)[1:]:
+        poses.append(RigidTransform(START + [0, 0.2 * s, 0.06]))
+    for s in np.linspace(0, 1, 6)[1:]:
+        poses.append(RigidTransform(GOAL + [0, 0, 0.06 * (1 - s)]))
+    return poses
+
+
+def _candidate(R, score):
+    # The TCP 1 cm above the cube's centre (O: the centre, world-aligned).
+    return GraspCandidate(X_OG=RigidTransform(R, [0.0, 0.0, 0.01]),
+                          score=score, opening=2 * HALF,
+                          metadata={"pregrasp_opening": 2 * HALF + 0.02})
+
+
+class Proposer:
+    def __init__(self, candidates):
+        self.candidates = candidates
+
+    def propose_grasps(self, object_points_F, scene_points_F=None, *,
+                       X_FO=None, max_grasps=10):
+        return list(self.candidates)
+
+
+CONFIG = FlowGroundingConfig()
+PROPOSER = Proposer([_candidate(CLOSE_ALONG_X, 0.9),
+                     _candidate(CLOSE_ALONG_Y, 0.5)])
+
+
+def test_the_grasp_that_misses_the_wall_at_the_goal_wins():
+    scene = np.vstack([_table(), _wall_beside_goal_in_x()])
+    choice = select_grasp(_cube_points(START), scene, _path(), PROPOSER,
+                          CONFIG)
+    assert choice.success, choice.reason
+    assert choice.reason == ""
+    closing_W = choice.X_OE.rotation().matrix()[:, 1]
+    assert abs(closing_W[1]) == pytest.approx(1.0)  # closes along y
+    # The better-scored grasp was passed over for its sweep.
+    assert any("sweeps through" in r for r in choice.rejections)
+
+
+def test_without_the_wall_the_best_grasp_is_kept():
+    choice = select_grasp(_cube_points(START), _table(), _path(), PROPOSER,
+                          CONFIG)
+    assert choice.success and choice.reason == ""
+    closing_W = choice.X_OE.rotation().matrix()[:, 1]
+    assert abs(closing_W[0]) == pytest.approx(1.0)
+    assert choice.score == pytest.approx(0.9)
+
+
+def test_when_every_grasp_sweeps_the_best_is_kept_and_says_so():
+    scene = np.vstack([_table(), _wall_beside_goal_in_x(),
+                       _wall_beside_goal_in_y()])
+    choice = select_grasp(_cube_points(START), scene, _path(), PROPOSER,
+                          CONFIG)
+    assert choice.success
+    assert choice.score == pytest.approx(0.9)
+    assert "carry" in choice.reason and "sweeps through" in choice.reason
+
+
+def test_what_the_object_is_set_on_is_not_an_obstacle():
+    # A block under the goal (the object is stacked on it) and the table:
+    # neither is in the carry's obstacles; the wall beside the goal is.
+    below = _cube_points(GOAL - [0, 0, 2 * HALF + 0.001])
+    wall = _wall_beside_goal_in_x()
+    obstacles = np.vstack([_table(), below, wall])
+    kept = carry_obstacles(_cube_points(START), obstacles,
+                           RigidTransform(START), RigidTransform(GOAL),
+                           CONFIG)
+    footprint = np.linalg.norm(kept[:, :2] - GOAL[:2], axis=1) < 0.035
+    assert not np.any(footprint & (kept[:, 2] < HALF))
+    assert len(kept) >= len(wall)
+    assert {tuple(p) for p in wall} <= {tuple(p) for p in kept}
+    # And a grasp's closed fingers beside the stacked block don't count it.
+    tree_points = carry_obstacles(_cube_points(START),
+                                  np.vstack([_table(), below]),
+                                  RigidTransform(START),
+                                  RigidTransform(GOAL), CONFIG)
+    from scipy.spatial import cKDTree
+    why = check_carry_collisions(
+        _candidate(CLOSE_ALONG_X, 1.0).X_OG, _path(), 2 * HALF,
+        cKDTree(tree_points), tree_points, CONFIG)
+    assert why == ""

@@ -1,0 +1,169 @@
+"""The twin imagines a hang: the handle slides onto a rack's arm.
+
+Known answers from the task's own predicate (HangMugTask.state: the arm's
+segment passes through the handle opening), on SceneObjects made by hand
+with the models' frames (arm_root/arm_tip, handle_opening), and from the
+twin's own TwinScene on the HangMug scenario (the frames come from the
+SDFs).
+"""
+
+import unittest
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+
+from novaplan_drake.backends.embedded.twin_video import (
+    HANG_LEAD_IN,
+    _named_frames,
+    SceneObject,
+    TwinVideoConfig,
+    goal_pose,
+    hang_goal_and_lead_in,
+    is_hang,
+    plan_rollout,
+)
+from novaplan_drake.tasks.novaflow_tasks import HangMugTask
+from novaplan_drake.types import Action
+
+ROOT_R = np.array([-0.008, 0.0, 0.20])
+TIP_R = np.array([-0.118, 0.0, 0.20])
+OPENING_M = np.array([0.0, 0.046, 0.045])
+
+
+def _scene(rack_yaw=0.3, mug_yaw=-0.4):
+    rack = SceneObject(
+        "rack_blue", RigidTransform(RotationMatrix.MakeZRotation(rack_yaw),
+                                    [0.62, 0.12, 0.0]),
+        np.array([-0.118, -0.07, 0.0]), np.array([0.07, 0.07, 0.262]),
+        movable=False, frames_O={"arm_root": RigidTransform(ROOT_R),
+                                 "arm_tip": RigidTransform(TIP_R)})
+    mug = SceneObject(
+        "mug_red", RigidTransform(RotationMatrix.MakeZRotation(mug_yaw),
+                                  [0.44, -0.15, 0.0]),
+        np.array([-0.035, -0.035, 0.0]), np.array([0.035, 0.065, 0.085]),
+        frames_O={"handle_opening": RigidTransform(OPENING_M)})
+    return {"rack_blue": rack, "mug_red": mug}
+
+
+HANG = Action(text="hang the red mug on the blue rack",
+              track_object="mug_red", verb="hang", object="mug_red",
+              target="rack_blue", relation="on")
+
+
+def _arm_W(objects):
+    rack = objects["rack_blue"]
+    return (RigidTransform(rack.frame_W("arm_root")),
+            RigidTransform(rack.frame_W("arm_tip")))
+
+
+class HangGoalTest(unittest.TestCase):
+    def test_goal_puts_the_arm_through_the_handle(self):
+        for rack_yaw, mug_yaw in ((0.3, -0.4), (-0.2, 2.9), (0.0, 1.4)):
+            objects = _scene(rack_yaw, mug_yaw)
+            self.assertTrue(is_hang(HANG, objects))
+            X_WM = goal_pose(HANG, objects, "mug_red")
+            through, lowest = HangMugTask().state(X_WM, *_arm_W(objects))
+            self.assertTrue(through, (rack_yaw, mug_yaw))
+            self.assertGreater(lowest, 0.05)
+            # Upright, turned by the nearer of the two yaws along the arm.
+            rpy = RollPitchYaw(X_WM.rotation())
+            self.assertAlmostEqual(rpy.roll_angle(), 0.0)
+            self.assertAlmostEqual(rpy.pitch_angle(), 0.0)
+            turn = np.angle(np.exp(1j * (rpy.yaw_angle() - mug_yaw)))
+            self.assertLessEqual(abs(turn), np.pi / 2 + 1e-9)
+            # Dropped until the opening's top bar rests on the arm, it is
+            # still through.
+            X_rested = RigidTransform(X_WM.rotation(),
+                                      X_WM.translation() + [0, 0, -0.011])
+            self.assertTrue(HangMugTask().state(X_rested,
+                                                *_arm_W(objects))[0])
+
+    def test_lead_in_is_beyond_the_tip_along_the_arm(self):
+        objects = _scene()
+        X_goal, X_lead = hang_goal_and_lead_in(objects["mug_red"],
+                                               objects["rack_blue"])
+        X_root, X_tip = _arm_W(objects)
+        along = X_tip.translation() - X_root.translation()
+        offset = X_lead.translation() - X_goal.translation()
+        # Parallel to the arm, pointing past the tip.
+        self.assertAlmostEqual(
+            float(np.linalg.norm(np.cross(offset, along))), 0.0, places=9)
+        self.assertGreater(float(offset @ along), 0.0)
+        p_opening = X_lead @ OPENING_M
+        past_tip = (p_opening - X_tip.translation()) @ (
+            along / np.linalg.norm(along))
+        self.assertAlmostEqual(past_tip, HANG_LEAD_IN, places=6)
+        self.assertFalse(HangMugTask().state(X_lead, X_root, X_tip)[0])
+
+    def test_not_a_hang_without_the_frames(self):
+        objects = _scene()
+        bare = dict(objects)
+        bare["rack_blue"] = SceneObject(
+            "rack_blue", objects["rack_blue"].X_WO,
+            objects["rack_blue"].lower_O, objects["rack_blue"].upper_O,
+            movable=False)
+        self.assertFalse(is_hang(HANG, bare))
+        place = Action(text="put the red mug on the blue rack",
+                       track_object="mug_red", verb="pick_place",
+                       object="mug_red", target="rack_blue", relation="on")
+        self.assertFalse(is_hang(place, objects))
+        with self.assertRaisesRegex(ValueError, "no frame 'spout'"):
+            objects["mug_red"].frame_W("spout")
+
+
+class HangRolloutTest(unittest.TestCase):
+    def test_the_handle_slides_onto_the_arm(self):
+        objects = _scene()
+        plan = plan_rollout(HANG, objects, RigidTransform([1.1, 0.0, 0.5]),
+                            TwinVideoConfig(severity="clean"),
+                            np.random.default_rng(3), draw_artifacts=False)
+        X_root, X_tip = _arm_W(objects)
+        a, b = X_root.translation(), X_tip.translation()
+        u = (b - a) / np.linalg.norm(b - a)
+
+        def off_arm(X_WM):
+            # The opening's distance from the arm's (infinite) line.
+            d = X_WM @ OPENING_M - a
+            return float(np.linalg.norm(d - (d @ u) * u))
+
+        distances = [off_arm(X) for X in plan.X_WO]
+        # It starts far from the arm, ends on it (HANG_DROP below its axis)
+        # and is hung at the last frame.
+        self.assertGreater(distances[0], 0.1)
+        self.assertLess(distances[-1], 0.011)
+        self.assertTrue(HangMugTask().state(plan.X_WO[-1], X_root, X_tip)[0])
+        # Once on the arm's line it stays there: the last stretch of the
+        # carry is a slide along the arm, not a sweep through it.
+        first_on_line = next(k for k, d in enumerate(distances) if d < 0.012)
+        self.assertTrue(all(d < 0.012 for d in distances[first_on_line:]))
+        along = [float((X @ OPENING_M - a) @ u)
+                 for X in plan.X_WO[first_on_line:]]
+        self.assertGreater(along[0], np.linalg.norm(b - a))  # past the tip
+        self.assertTrue(np.all(np.diff(along) <= 1e-9))  # then slides in
+
+
+class NamedFramesTest(unittest.TestCase):
+    def test_the_models_frames_reach_the_twin(self):
+        from novaplan_drake.resources import configure_parser, models_dir
+        plant = MultibodyPlant(0.0)
+        parser = configure_parser(Parser(plant))
+        frames = {}
+        for name in ("rack_blue", "mug_red"):
+            (instance,) = parser.AddModels(
+                str(models_dir() / "scene" / f"{name}.sdf"))
+            body = plant.GetBodyByName(name, instance)
+            frames[name] = _named_frames(plant, instance, body)
+        plant.Finalize()
+        self.assertEqual(set(frames["rack_blue"]), {"arm_root", "arm_tip"})
+        np.testing.assert_allclose(
+            frames["rack_blue"]["arm_tip"].translation(), TIP_R, atol=1e-9)
+        np.testing.assert_allclose(
+            frames["mug_red"]["handle_opening"].translation(), OPENING_M,
+            atol=1e-9)
+
+
+if __name__ == "__main__":
+    unittest.main()
