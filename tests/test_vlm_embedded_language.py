@@ -75,7 +75,18 @@ class TestInstructionGrammar:
         assert (task.action.track_object, task.action.target,
                 task.action.relation) == ("block_red", "bin_red", "in")
 
+    def test_one_drawer_is_a_single_sub_goal(self):
+        """NovaFlow's drawer opening names the cabinet's drawers."""
+        task = parse_instruction("Open the right drawer.")
+        assert isinstance(task, SingleActionTask)
+        assert (task.action.verb, task.action.track_object) == (
+            "open", "drawer_right")
+        task = parse_instruction("close the left drawer")
+        assert (task.action.verb, task.action.track_object) == (
+            "close", "drawer_left")
+
     @pytest.mark.parametrize("text, problem", [
+        ("open the top drawer", "drawers"),
         ("stack the blocks: red at the bottom, then pink", "'pink' is not"),
         ("Stack the green block on the red block, then the blue block on "
          "the red block", "two blocks on one block"),
@@ -134,16 +145,16 @@ class TestTaskState:
         state = task_state(task, empty)
         assert not state.plan_in_advance
         assert [s.action.track_object for s in state.steps] == [
-            "drawer_top", "drawer_bottom"]
-        opened = (Action("Open the top drawer.", "drawer_top", verb="open"),)
+            "drawer_left", "drawer_right"]
+        opened = (Action("Open the left drawer.", "drawer_left", verb="open"),)
         state = task_state(task, empty, opened)
         assert [s.action.track_object for s in state.steps] == [
-            "drawer_bottom"]
+            "drawer_right"]
         found = graph(block("block_blue", 0.4, 0.0))
         state = task_state(task, found, opened)
         (step,) = state.steps
         assert (step.action.track_object, step.action.target,
-                step.action.relation) == ("block_blue", "drawer_bottom",
+                step.action.relation) == ("block_blue", "drawer_right",
                                           "on")
 
     def test_assembly_follows_the_order(self):

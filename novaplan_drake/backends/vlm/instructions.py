@@ -42,6 +42,9 @@ Assembly in order (-> AssemblyTask, names <noun>_<c> such as peg_yellow):
     assemble the <receptacle>: <part>, then <part>, ...
     pick up the <c> object and insert it    (FMB's single-step template)
 
+One drawer (-> SingleActionTask, NovaFlow's drawer opening):
+    (open|close) the (left|right) drawer
+
 One sub-goal (-> SingleActionTask): any sentence of
 novaplan_drake.language.parse_action_text ("put the red block on the blue
 block"), resolved against the catalogue names.
@@ -368,6 +371,8 @@ def _parse_search(text: str, instruction: str):
                 place = _object_name(phrase, instruction)
         return SearchTask(target=target, place_relation=relation,
                           place_target=place)
+    if re.match(r"^(?:open|close) the (?:left|right) drawer$", text):
+        return None  # One drawer to open or close: a single sub-goal.
     if "drawer" in text:
         raise InstructionParseError(
             instruction, "this mentions drawers, but is not a known search "
@@ -417,11 +422,13 @@ def _parse_assembly(text: str, instruction: str):
 # ----- entry point --------------------------------------------------------
 
 def catalogue_names() -> list:
-    """The names a single sub-goal may use: blocks and bins by colour, and
-    the table."""
+    """The names a single sub-goal may use: blocks and bins by colour, the
+    cabinet's drawers and the table."""
     from novaplan_drake.backends.vlm.scene_graph import BIN_COLOURS
+    from novaplan_drake.backends.vlm.task_state import DEFAULT_DRAWERS
     return ([f"block_{c}" for c in COLOURS]
-            + [f"bin_{c}" for c in BIN_COLOURS] + ["table"])
+            + [f"bin_{c}" for c in BIN_COLOURS] + list(DEFAULT_DRAWERS)
+            + ["table"])
 
 
 def parse_instruction(instruction: str, object_names=None) -> Task:

@@ -46,7 +46,8 @@ from novaplan_drake.backends.vlm.scene_graph import (
 )
 from novaplan_drake.types import Action
 
-DEFAULT_DRAWERS = ("drawer_top", "drawer_bottom")
+# The cabinet of the search and drawer tasks (models/scene/cabinet.sdf).
+DEFAULT_DRAWERS = ("drawer_left", "drawer_right")
 
 
 def display_name(name: str) -> str:
