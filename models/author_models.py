@@ -1563,7 +1563,7 @@ def saucer_sdf(colour="yellow"):
 
 # ----- plant watering: the watering can and the plant ----------------------
 
-CAN_RADIUS = 0.04
+CAN_RADIUS = 0.034  # 68 mm: within the 2F-85 stroke with its margins
 CAN_HEIGHT = 0.09
 CAN_MASS = 0.4
 # The handle is a bar across the top along y (fingers close along x round
@@ -1572,7 +1572,7 @@ CAN_HANDLE_BAR = (0.012, 0.07, 0.012)
 CAN_HANDLE_Z = 0.134
 CAN_POST = 0.010
 CAN_POST_Y = 0.03
-CAN_SPOUT_ROOT = (0.035, 0.025)  # x, z
+CAN_SPOUT_ROOT = (0.03, 0.025)  # x, z
 CAN_SPOUT_END = (0.13, 0.12)
 CAN_SPOUT_WIDTH = 0.014
 CAN_ROSE = (0.014, 0.012)  # radius, length

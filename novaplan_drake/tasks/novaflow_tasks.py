@@ -311,9 +311,12 @@ class WaterPlantTask(Task):
             self.plant_name: _yawed(g.uniform(0.58, 0.64),
                                     g.uniform(0.02, 0.16), 0.0,
                                     g.uniform(-np.pi, np.pi)),
+            # The spout (the can's +x) toward the plant's side (+y), give
+            # or take 20 degrees: a pour then tilts the can across the
+            # camera's view, not toward it.
             self.can: _yawed(g.uniform(0.40, 0.46), g.uniform(-0.2, -0.1),
-                             0.0, g.uniform(-np.radians(30),
-                                            np.radians(30))),
+                             0.0, g.uniform(np.radians(70),
+                                            np.radians(110))),
         }
 
     def oracle_plan(self, seed: int | None = None) -> list:

@@ -75,6 +75,9 @@ from novaplan_drake.types import (
 )
 
 PUSH_VERBS = ("push", "poke", "nudge", "slide")
+# The widest half-width the twin's hand pinches (its thumb reaches 41-106
+# mm from its base).
+MAX_PINCH_HALF_WIDTH = 0.06
 
 ARTIFACTS = ("placement_error", "wrong_object", "telekinesis",
              "temporal_jitter", "geometric_warp", "hand_out_of_view",
@@ -359,6 +362,64 @@ def hang_goal_and_lead_in(obj: SceneObject, target: SceneObject):
             RigidTransform(R_goal, p_goal + lead * u))
 
 
+# Pouring: the vessel pitches its spout side (+x) down by POUR_PITCH with
+# the spout's tip POUR_HEIGHT above the target's rim, turning about a
+# point on its axis at POUR_PIVOT of its height (where a hand holds a can:
+# the wrist, not the base, turns).
+POUR_PITCH = np.radians(42.0)
+POUR_HEIGHT = 0.07
+POUR_PIVOT = 0.85
+POUR_MAX_KEPT_YAW = np.radians(60.0)
+# The frames of a pour video (fractions of the video): reach, close, move
+# to the pre-pour pose, tilt, hold, tilt back, set down; the rest releases
+# and retreats. The hold is what waters the plant.
+POUR_PHASES = (0.22, 0.07, 0.17, 0.1, 0.22, 0.07, 0.1)
+
+
+def is_pour(action: Action, objects: dict) -> bool:
+    """Whether the action pours from a spouted object over a target's rim."""
+    target = objects.get(action.target)
+    obj = objects.get(action.track_object)
+    return (action.verb == "pour" and target is not None and obj is not None
+            and "pot_rim_centre" in target.frames_O
+            and "spout_tip" in obj.frames_O)
+
+
+def pour_poses(obj: SceneObject, target: SceneObject):
+    """(pre-pour, pour, set-down) poses of a spouted object.
+
+    The spout faces the target: the object keeps its yaw when its +x (the
+    spout's side) is within POUR_MAX_KEPT_YAW of the direction to the
+    target, else turns to face it. The pour pose pitches it
+    by POUR_PITCH with the spout's tip POUR_HEIGHT above the target's rim
+    centre; the pre-pour pose is upright with the pivot (on its axis, at
+    POUR_PIVOT of its height) where the pour pose has it; the set-down pose
+    is the pre-pour pose lowered onto the support it started on.
+    """
+    p_W_rim = target.frame_W("pot_rim_centre")
+    towards = p_W_rim[:2] - obj.X_WO.translation()[:2]
+    if np.linalg.norm(towards) < 1e-6:
+        raise ValueError(f"{obj.name!r} stands on {target.name!r}'s rim; "
+                         f"the twin cannot pour from there")
+    yaw = float(np.arctan2(towards[1], towards[0]))
+    current_yaw = RollPitchYaw(obj.X_WO.rotation()).yaw_angle()
+    if abs(np.angle(np.exp(1j * (yaw - current_yaw)))) <= POUR_MAX_KEPT_YAW:
+        # Lift and tilt, no turn: the pour stands where the spout, pointing
+        # as it does, reaches over the rim.
+        yaw = current_yaw
+    R_upright = RotationMatrix.MakeZRotation(yaw)
+    R_pour = R_upright @ RotationMatrix.MakeYRotation(POUR_PITCH)
+    p_O_tip = obj.frames_O["spout_tip"].translation()
+    p_W_tip = p_W_rim + [0.0, 0.0, POUR_HEIGHT]
+    X_pour = RigidTransform(R_pour, p_W_tip - R_pour @ p_O_tip)
+    p_O_pivot = np.array([0.0, 0.0, POUR_PIVOT * obj.upper_O[2]])
+    p_W_pivot = X_pour @ p_O_pivot
+    X_pre = RigidTransform(R_upright, p_W_pivot - R_upright @ p_O_pivot)
+    X_down = RigidTransform(R_upright, np.append(
+        X_pre.translation()[:2], obj.X_WO.translation()[2]))
+    return X_pre, X_pour, X_down
+
+
 def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
     """Where the action puts the moved object (its frame's pose)."""
     obj = objects[moved]
@@ -368,6 +429,8 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
     target = objects.get(action.target)
     if is_hang(action, objects) and moved == action.track_object:
         return hang_goal_and_lead_in(obj, target)[0]
+    if is_pour(action, objects) and moved == action.track_object:
+        return pour_poses(obj, target)[2]
     relation = action.relation or ("on" if target is not None else "")
     # Keep the object's orientation: the hand carries it without turning it
     # (a placement is judged by position; a turn would only add the
@@ -409,6 +472,26 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
     return RigidTransform(R_goal, p - R_goal @ center_offset_O)
 
 
+def _pour_pose_at(k, keys, X_start, X_pre, X_pour, X_down, lift):
+    """The object's pose at frame k of a pour's carry. keys: the frames
+    that end the grasp, the move, the tilt, the hold, the tilt back and
+    the set-down."""
+    closed, moved, tilted, held, back, down = keys
+
+    def fraction(a, b):
+        return _min_jerk((k - a) / max(b - a, 1))
+
+    if k <= moved:
+        return _interpolate(X_start, X_pre, fraction(closed, moved), lift)
+    if k <= tilted:
+        return _interpolate(X_pre, X_pour, fraction(moved, tilted))
+    if k <= held:
+        return X_pour
+    if k <= back:
+        return _interpolate(X_pour, X_pre, fraction(held, back))
+    return _interpolate(X_pre, X_down, fraction(back, down))
+
+
 def _grasp_frame(obj: SceneObject, generator, X_WCamera: RigidTransform):
     """A top-down pinch grasp: hand frame axes and the contact geometry.
 
@@ -419,20 +502,28 @@ def _grasp_frame(obj: SceneObject, generator, X_WCamera: RigidTransform):
     """
     R_WO = obj.X_WO.rotation().matrix()
     normals = [R_WO[:, 0], -R_WO[:, 0], R_WO[:, 1], -R_WO[:, 1]]
+    half = obj.half_extents
+
+    def half_width(n):
+        # The object's half-width along a horizontal direction.
+        x = _unit(np.append(n[:2], 0.0))
+        return (abs(np.dot(x, R_WO[:, 0])) * half[0]
+                + abs(np.dot(x, R_WO[:, 1])) * half[1])
+
     view = obj.center_W() - X_WCamera.translation()
     view[2] = 0
-    scores = [-abs(float(np.dot(_unit(n), _unit(view)))) for n in normals]
+    # Across the line of sight first, among the widths a hand can pinch (a
+    # watering can is pinched across its tank, not along its spout).
+    scores = [-abs(float(np.dot(_unit(n), _unit(view))))
+              - (10.0 if half_width(n) > MAX_PINCH_HALF_WIDTH else 0.0)
+              for n in normals]
     order = np.argsort(scores)[::-1]
     choice = order[0] if generator.random() < 0.5 else order[1]
     x_H = _unit(np.append(normals[choice][:2], 0.0))
     z_H = np.array([0.0, 0.0, -1.0])
     y_H = np.cross(z_H, x_H)
     R_WH = RotationMatrix(np.column_stack([x_H, y_H, z_H]))
-    # Half-widths of the object along x_H and y_H.
-    half = obj.half_extents
-    along = abs(np.dot(x_H, R_WO[:, 0])) * half[0] + abs(
-        np.dot(x_H, R_WO[:, 1])) * half[1]
-    return R_WH, along
+    return R_WH, half_width(normals[choice])
 
 
 def _grasp_posture_and_pose(obj: SceneObject, R_WH: RotationMatrix,
@@ -551,12 +642,32 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
             X_WO_goal.translation() + np.append(offset, 0.0))
 
     T = config.num_frames
+    pouring = (moved == action.track_object and action.verb not in
+               PUSH_VERBS and is_pour(action, objects))
     # Phase boundaries as fractions of the video, jittered per rollout.
     reach_end = int(round(T * generator.uniform(0.27, 0.33)))
     close_end = reach_end + max(2, int(round(T * 0.1)))
     carry_end = close_end + int(round(T * generator.uniform(0.37, 0.42)))
     carry_end = min(carry_end, T - 4)
     release_end = min(carry_end + 3, T - 1)
+    pour_keys = None
+    if pouring:
+        # The carry is longer (move, tilt, hold, tilt back, set down): the
+        # reach and the release are quicker.
+        bounds = np.round(T * np.cumsum(POUR_PHASES)).astype(int)
+        reach_end, close_end = int(bounds[0]), int(bounds[1])
+        pour_keys = [int(b) for b in bounds[1:]]  # ends of the carry's parts
+        carry_end = min(pour_keys[-1], T - 2)
+        pour_keys[-1] = carry_end
+        release_end = min(carry_end + 1, T - 1)
+        X_pre, X_pour, _ = pour_poses(obj, objects[action.target])
+        # Whatever moved the goal (jitter, a placement error) moves the
+        # whole pour with it.
+        shift = X_WO_goal.translation() - goal_pose(
+            action, objects, action.track_object).translation()
+        X_pre = RigidTransform(X_pre.rotation(), X_pre.translation() + shift)
+        X_pour = RigidTransform(X_pour.rotation(),
+                                X_pour.translation() + shift)
 
     pushing = action.verb in PUSH_VERBS
     if pushing:
@@ -629,7 +740,10 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
             object_pose = obj.X_WO
         elif k <= carry_end:
             s = _min_jerk((k - close_end) / (carry_end - close_end))
-            if X_WO_lead_in is None:
+            if pour_keys is not None:
+                object_pose = _pour_pose_at(k, pour_keys, obj.X_WO, X_pre,
+                                            X_pour, X_WO_goal, lift)
+            elif X_WO_lead_in is None:
                 object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
             elif s < HANG_CARRY_SPLIT:
                 # Up and over to the lead-in, ending level (no lift bump
