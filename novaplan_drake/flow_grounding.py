@@ -264,6 +264,19 @@ class FlowGroundingConfig:
     # registered frames around the gap (a hand hides part of it; an
     # object sinking through its support loses most of it).
     reanchor_gap_min_area_fraction: float = 0.4
+    # An object that vanishes at the end of the video (into what receives
+    # it: a box through its lid's hole, a peg into its board, under the
+    # hand that sets it down) is held at its last registered pose for the
+    # rest, when at least `reanchor_tail_min_valid_fraction` of the frames
+    # before registered and in every frame after it shows less than
+    # `reanchor_tail_max_area_fraction` of its frame-0 mask area (it is
+    # gone from view, not seen and failing to fit), and it was coming to
+    # rest: its last two registered frames moved it at most
+    # `reanchor_tail_max_speed_m_per_frame` a frame (one hidden mid-carry
+    # is not held where it was last seen). 0 turns it off.
+    reanchor_tail_min_valid_fraction: float = 0.5
+    reanchor_tail_max_area_fraction: float = 0.5
+    reanchor_tail_max_speed_m_per_frame: float = 0.004
 
     # --- hand flow (interop 7.2)
     hand_epsilon: float = 0.9
@@ -391,12 +404,15 @@ class FlowGroundingConfig:
                 f"FlowGroundingConfig.reanchor_max_gap_frames must be >= 0, "
                 f"got {self.reanchor_max_gap_frames}")
         for name in ("reanchor_gap_min_seen",
-                     "reanchor_gap_min_area_fraction"):
+                     "reanchor_gap_min_area_fraction",
+                     "reanchor_tail_min_valid_fraction",
+                     "reanchor_tail_max_area_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be in "
                                  f"[0, 1], got {getattr(self, name)}")
         for name in ("reanchor_gap_mask_margin_px", "reanchor_grid_stride_px",
-                     "reanchor_grid_max_points", "carry_exclusion_m"):
+                     "reanchor_grid_max_points", "carry_exclusion_m",
+                     "reanchor_tail_max_speed_m_per_frame"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
@@ -1097,6 +1113,7 @@ def reanchor_object_motions(
             methods.append("unconfirmed" if valid[frame] else "failed")
     _bridge_gaps(refined, refined_valid, methods, config, masks,
                  intrinsics, p_C0_points)
+    _hold_vanished_tail(refined, refined_valid, methods, config, masks)
     return ReanchoredMotions(refined, refined_valid, num_points, support,
                              residuals, tuple(methods))
 
@@ -1150,6 +1167,45 @@ def _interpolate_motion(X_a: np.ndarray, X_b: np.ndarray, s: float):
     X[:3, :3] = X_a[:3, :3] @ Rotation.from_rotvec(s * relative).as_matrix()
     X[:3, 3] = (1.0 - s) * X_a[:3, 3] + s * X_b[:3, 3]
     return X
+
+
+def _hold_vanished_tail(motions: np.ndarray, valid: np.ndarray,
+                        methods: list, config: FlowGroundingConfig,
+                        masks: np.ndarray) -> None:
+    """Holds the last registered motion over a final run of frames in
+    which the object has vanished from view, in place (see
+    FlowGroundingConfig.reanchor_tail_min_valid_fraction). Its frames
+    become valid and "held"; an object still in view whose fit fails, one
+    that vanishes early in the video or one hidden while it still moves
+    stays invalid."""
+    if config.reanchor_tail_min_valid_fraction <= 0 or valid[-1]:
+        return
+    registered = np.flatnonzero(valid)
+    if registered.size == 0:
+        return
+    last = int(registered[-1])
+    T = valid.shape[0]
+    if (last + 1) < config.reanchor_tail_min_valid_fraction * T or (
+            np.count_nonzero(valid[:last + 1])
+            < config.reanchor_tail_min_valid_fraction * T):
+        return
+    previous = registered[-3] if registered.size >= 3 else registered[0]
+    speed = float(np.linalg.norm(motions[last][:3, 3]
+                                 - motions[previous][:3, 3])) / max(
+        last - int(previous), 1)
+    if speed > config.reanchor_tail_max_speed_m_per_frame:
+        return
+    area_0 = np.count_nonzero(masks[0])
+    if area_0 == 0:
+        return
+    if any(np.count_nonzero(masks[frame])
+           >= config.reanchor_tail_max_area_fraction * area_0
+           for frame in range(last + 1, T)):
+        return
+    for frame in range(last + 1, T):
+        motions[frame] = motions[last]
+        valid[frame] = True
+        methods[frame] = "held"
 
 
 def _bridge_gaps(motions: np.ndarray, valid: np.ndarray, methods: list,

@@ -17,6 +17,7 @@ import time
 import unittest
 from pathlib import Path
 
+import novaplan_drake
 from novaplan_drake.bench.tasks import (
     EPISODES_FILE,
     META_FILE,
@@ -201,6 +202,13 @@ class TestRunner(unittest.TestCase):
                 self.assertEqual(meta["workers"], 2)
                 self.assertEqual(meta["episodes_run"], 2)
                 self.assertTrue(meta["sessions"][0]["finished"])
+                # Which code ran them (this checkout: a commit).
+                code = meta["sessions"][0]["code"]
+                self.assertEqual(code["package_version"],
+                                 novaplan_drake.__version__)
+                if (Path(novaplan_drake.__file__).parents[1]
+                        / ".git").exists():
+                    self.assertRegex(code["commit"], r"^[0-9a-f]{40}$")
                 records[executor] = sorted(
                     (stable(r) for r in lines),
                     key=lambda r: (r["method"], r["seed"]))

@@ -5,6 +5,10 @@ A 5 cm cube is carried 20 cm along world y and set down beside a wall (a
 rack's post, a bin's side); the fingers of a grasp closing along world x
 would sweep through the wall at the goal, those of one closing along y
 would not. Known answers, no renderer.
+
+And the end of a carry: an object that vanishes from view at the end of
+the video (into a box, a peg into its board) is held at its last
+registered pose, where one that stays in view is not.
 """
 
 import numpy as np
@@ -140,3 +144,66 @@ def test_what_the_object_is_set_on_is_not_an_obstacle():
         _candidate(CLOSE_ALONG_X, 1.0).X_OG, _path(), 2 * HALF,
         cKDTree(tree_points), tree_points, CONFIG)
     assert why == ""
+
+
+# ---------------------------------------------------------------------------
+# An object that vanishes at the end (into a box, a board's hole): held.
+
+from novaplan_drake.flow_grounding import _hold_vanished_tail  # noqa: E402
+
+
+def _tail_case(last_valid, tail_area, T=20, final_speed=0.001):
+    # Moving 1 cm a frame, slowing to final_speed over the last three
+    # registered frames.
+    motions = np.tile(np.eye(4), (T, 1, 1))
+    x = 0.0
+    for k in range(T):
+        motions[k, :3, 3] = [x, 0.0, 0.0]
+        x += final_speed if k >= last_valid - 2 else 0.01
+    valid = np.arange(T) <= last_valid
+    masks = np.zeros((T, 20, 20), dtype=bool)
+    masks[:, 5:15, 5:15] = True  # 100 px
+    masks[last_valid + 1:] = False
+    masks[last_valid + 1:, 5:5 + tail_area // 10, 5:15] = True
+    methods = ["reanchored"] * T
+    return motions, valid, masks, methods
+
+
+def test_a_vanished_tail_is_held_at_the_last_registered_pose():
+    motions, valid, masks, methods = _tail_case(13, 20)
+    last = motions[13].copy()
+    _hold_vanished_tail(motions, valid, methods, CONFIG, masks)
+    assert valid.all()
+    assert methods[14:] == ["held"] * 6 and methods[13] == "reanchored"
+    for k in range(14, 20):
+        np.testing.assert_array_equal(motions[k], last)
+
+
+@pytest.mark.parametrize("last_valid, tail_area, why", [
+    (13, 60, "still in view: its fit failed, it did not vanish"),
+    (6, 0, "vanished early: too little of the video registered"),
+])
+def test_a_tail_that_did_not_vanish_late_stays_invalid(last_valid, tail_area,
+                                                       why):
+    motions, valid, masks, methods = _tail_case(last_valid, tail_area)
+    before = motions.copy()
+    _hold_vanished_tail(motions, valid, methods, CONFIG, masks)
+    assert not valid[last_valid + 1:].any(), why
+    np.testing.assert_array_equal(motions, before)
+
+
+def test_an_object_hidden_while_it_moves_is_not_held():
+    # A hand covers it mid-carry: holding it there would set it down short.
+    motions, valid, masks, methods = _tail_case(13, 0, final_speed=0.01)
+    before = motions.copy()
+    _hold_vanished_tail(motions, valid, methods, CONFIG, masks)
+    assert not valid[14:].any()
+    np.testing.assert_array_equal(motions, before)
+
+
+def test_the_tail_hold_can_be_turned_off():
+    import dataclasses
+    motions, valid, masks, methods = _tail_case(13, 0)
+    _hold_vanished_tail(motions, valid, methods, dataclasses.replace(
+        CONFIG, reanchor_tail_min_valid_fraction=0.0), masks)
+    assert not valid[14:].any()

@@ -1,4 +1,5 @@
-"""The twin imagines a hang: the handle slides onto a rack's arm.
+"""The twin imagines a hang (the handle slides onto a rack's arm) and an
+insertion into a hole (the peg goes straight down into its board's hole).
 
 Known answers from the task's own predicate (HangMugTask.state: the arm's
 segment passes through the handle opening), on SceneObjects made by hand
@@ -17,6 +18,8 @@ from pydrake.multibody.plant import MultibodyPlant
 
 from novaplan_drake.backends.embedded.twin_video import (
     HANG_LEAD_IN,
+    HOLE_LEAD_IN,
+    hole_frame_name,
     _named_frames,
     SceneObject,
     TwinVideoConfig,
@@ -25,6 +28,7 @@ from novaplan_drake.backends.embedded.twin_video import (
     is_hang,
     plan_rollout,
 )
+from novaplan_drake.tasks.assembly import peg_insertion
 from novaplan_drake.tasks.novaflow_tasks import HangMugTask
 from novaplan_drake.types import Action
 
@@ -143,6 +147,68 @@ class HangRolloutTest(unittest.TestCase):
                  for X in plan.X_WO[first_on_line:]]
         self.assertGreater(along[0], np.linalg.norm(b - a))  # past the tip
         self.assertTrue(np.all(np.diff(along) <= 1e-9))  # then slides in
+
+
+class HoleGoalTest(unittest.TestCase):
+    def setUp(self):
+        from novaplan_drake.resources import configure_parser, models_dir
+        plant = MultibodyPlant(0.0)
+        parser = configure_parser(Parser(plant))
+        (board,) = parser.AddModels(str(models_dir() / "scene" /
+                                        "board_red.sdf"))
+        frames = _named_frames(plant, board,
+                               plant.GetBodyByName("board_red", board))
+        self.objects = {
+            "board_red": SceneObject(
+                "board_red", RigidTransform(RotationMatrix.MakeZRotation(0.2),
+                                            [0.6, 0.0, 0.0]),
+                np.array([-0.06, -0.13, 0.0]), np.array([0.06, 0.13, 0.035]),
+                movable=False, frames_O=frames),
+            "peg_green": SceneObject(
+                "peg_green", RigidTransform(RotationMatrix.MakeZRotation(2.0),
+                                            [0.42, 0.15, 0.0]),
+                np.array([-0.012, -0.012, 0.0]),
+                np.array([0.012, 0.012, 0.07]))}
+        self.action = Action(text="insert the green peg into the red board",
+                             track_object="peg_green", verb="insert",
+                             object="peg_green", target="board_red",
+                             relation="in")
+
+    def test_the_goal_is_in_the_pegs_own_hole(self):
+        self.assertEqual(hole_frame_name(self.action, self.objects,
+                                         "peg_green"), "hole_peg_green")
+        board = self.objects["board_red"]
+        X_WH = board.X_WO @ board.frames_O["hole_peg_green"]
+        X_goal = goal_pose(self.action, self.objects, "peg_green")
+        self.assertTrue(peg_insertion(X_WH.inverse() @ X_goal))
+        # Half a turn from the hole's yaw is as good (the profiles repeat),
+        # and nearer the peg's own yaw of 2 rad.
+        yaw = RollPitchYaw(X_goal.rotation()).yaw_angle()
+        self.assertAlmostEqual(abs(np.angle(np.exp(1j * (yaw - 0.2)))),
+                               np.pi)
+
+    def test_the_peg_goes_in_straight_down(self):
+        plan = plan_rollout(self.action, self.objects,
+                            RigidTransform([1.1, 0.0, 0.5]),
+                            TwinVideoConfig(severity="clean"),
+                            np.random.default_rng(2), draw_artifacts=False)
+        board = self.objects["board_red"]
+        X_WH = board.X_WO @ board.frames_O["hole_peg_green"]
+        # (The imagined goal is within the twin's goal jitter of the hole.)
+        p_goal = plan.goal_X_WO.translation()
+        heights = [X.translation()[2] - p_goal[2] for X in plan.X_WO]
+        offsets = [np.linalg.norm(X.translation()[:2] - p_goal[:2])
+                   for X in plan.X_WO]
+        # Above the hole from the lead-in height down: no sideways motion.
+        above = [k for k, h in enumerate(heights)
+                 if offsets[k] < 1e-6 and h <= HOLE_LEAD_IN + 1e-9]
+        self.assertTrue(above)
+        first = above[0]
+        # (The lead-in falls between two frames.)
+        self.assertGreater(heights[first], 0.6 * HOLE_LEAD_IN)
+        self.assertTrue(all(o < 1e-6 for o in offsets[first:]))
+        self.assertTrue(np.all(np.diff(heights[first:]) <= 1e-9))
+        self.assertTrue(peg_insertion(X_WH.inverse() @ plan.X_WO[-1]))
 
 
 class NamedFramesTest(unittest.TestCase):

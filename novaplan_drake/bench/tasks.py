@@ -303,6 +303,31 @@ class _RunMeta:
         _atomic_write_json(self.path, self.meta)
 
 
+def code_version() -> dict:
+    """Which code runs the episodes: the package's version and, from a git
+    checkout, its commit and whether it has uncommitted changes (a
+    benchmark folder filled over several sessions says which ran what)."""
+    import subprocess
+    import novaplan_drake
+    package = Path(novaplan_drake.__file__).resolve().parent
+    version = {"package_version": getattr(novaplan_drake, "__version__",
+                                          None),
+               "package_path": str(package), "commit": None, "dirty": None}
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(package.parent), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=10, check=True)
+        status = subprocess.run(
+            ["git", "-C", str(package.parent), "status", "--porcelain",
+             "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return version  # an installed wheel: no checkout to ask
+    version["commit"] = commit.stdout.strip() or None
+    version["dirty"] = bool(status.stdout.strip())
+    return version
+
+
 def _iso(unix_seconds: float) -> str:
     return datetime.datetime.fromtimestamp(
         unix_seconds, datetime.timezone.utc).isoformat(timespec="seconds")
@@ -706,6 +731,7 @@ def _run_locked(*, out: Path, tasks, methods, severities, trials, workers,
         "host": socket.gethostname(),
         "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
         "python": platform.python_version(),
+        "code": code_version(),
         "finished": False,
     }
     session["started_at"] = _iso(session["started_unix"])

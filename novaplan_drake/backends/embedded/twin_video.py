@@ -320,8 +320,8 @@ HANG_ALONG_ARM = 0.55
 HANG_DROP = 0.01
 # How far beyond the arm's tip the handle lines up before it slides on.
 HANG_LEAD_IN = 0.05
-# The fraction of a hang's carry spent reaching the lead-in pose.
-HANG_CARRY_SPLIT = 0.65
+# The fraction of a carry with a lead-in (a hang, a hole) spent reaching it.
+LEAD_IN_CARRY_SPLIT = 0.65
 
 
 def is_hang(action: Action, objects: dict) -> bool:
@@ -374,6 +374,39 @@ POUR_MAX_KEPT_YAW = np.radians(60.0)
 # to the pre-pour pose, tilt, hold, tilt back, set down; the rest releases
 # and retreats. The hold is what waters the plant.
 POUR_PHASES = (0.22, 0.07, 0.17, 0.1, 0.22, 0.07, 0.1)
+
+
+# Insertion into a hole: the receptacle names a frame hole_<object> at the
+# hole's floor centre (a board's holes); the object's frame is its bottom
+# centre. The object lines up HOLE_LEAD_IN above the floor, then goes
+# straight down.
+HOLE_LEAD_IN = 0.05
+
+
+def hole_frame_name(action: Action, objects: dict, moved: str):
+    """The target's frame for the moved object's hole, or None."""
+    target = objects.get(action.target)
+    name = f"hole_{moved}"
+    if (target is not None and (action.relation or "in") == "in"
+            and action.verb in ("insert", "pick_place", "put", "place")
+            and name in target.frames_O):
+        return name
+    return None
+
+
+def hole_goal(obj: SceneObject, target: SceneObject,
+              frame: str) -> RigidTransform:
+    """The object in its hole: its bottom centre on the hole's floor,
+    turned about z to the hole's yaw or half a turn from it, whichever is
+    nearer its own (the boards' profiles, round, square and hexagonal, all
+    repeat every half turn)."""
+    X_WH = target.X_WO @ target.frames_O[frame]
+    hole_yaw = RollPitchYaw(X_WH.rotation()).yaw_angle()
+    current_yaw = RollPitchYaw(obj.X_WO.rotation()).yaw_angle()
+    yaw = min((hole_yaw, hole_yaw + np.pi), key=lambda candidate: abs(
+        np.angle(np.exp(1j * (candidate - current_yaw)))))
+    return RigidTransform(RotationMatrix.MakeZRotation(yaw),
+                          X_WH.translation())
 
 
 def is_pour(action: Action, objects: dict) -> bool:
@@ -431,6 +464,9 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
         return hang_goal_and_lead_in(obj, target)[0]
     if is_pour(action, objects) and moved == action.track_object:
         return pour_poses(obj, target)[2]
+    if hole_frame_name(action, objects, moved) is not None:
+        return hole_goal(obj, target, hole_frame_name(action, objects,
+                                                      moved))
     relation = action.relation or ("on" if target is not None else "")
     # Keep the object's orientation: the hand carries it without turning it
     # (a placement is judged by position; a turn would only add the
@@ -691,8 +727,9 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         lift = config.lift_height * generator.uniform(0.8, 1.2)
     if "implausible_motion" in artifacts:
         lift = -0.6 * config.lift_height  # through the table
-    # A hang slides the handle onto the arm from beyond its tip: the carry
-    # goes to a lead-in pose first (the goal moved along the arm).
+    # A hang slides the handle onto the arm from beyond its tip, a peg
+    # goes into its hole straight down from above it: the carry goes to a
+    # lead-in pose first, then along the last stretch.
     X_WO_lead_in = None
     if (not pushing and moved == action.track_object
             and is_hang(action, objects)):
@@ -703,6 +740,10 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         X_WO_lead_in = RigidTransform(
             X_WO_goal.rotation(), X_WO_goal.translation()
             + X_WO_hang_lead_in.translation() - X_WO_hung.translation())
+    elif not pushing and hole_frame_name(action, objects, moved):
+        X_WO_lead_in = RigidTransform(
+            X_WO_goal.rotation(),
+            X_WO_goal.translation() + [0.0, 0.0, HOLE_LEAD_IN])
     X_HO = X_WH_contact.inverse() @ obj.X_WO
     X_WH_goal = X_WO_goal @ X_HO.inverse()
     # Approach from above and behind the grasp, outside the object.
@@ -745,15 +786,15 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                                             X_pour, X_WO_goal, lift)
             elif X_WO_lead_in is None:
                 object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
-            elif s < HANG_CARRY_SPLIT:
+            elif s < LEAD_IN_CARRY_SPLIT:
                 # Up and over to the lead-in, ending level (no lift bump
                 # at the arm), then along the arm.
                 object_pose = _interpolate(obj.X_WO, X_WO_lead_in,
-                                           s / HANG_CARRY_SPLIT)
+                                           s / LEAD_IN_CARRY_SPLIT)
             else:
                 object_pose = _interpolate(
                     X_WO_lead_in, X_WO_goal,
-                    (s - HANG_CARRY_SPLIT) / (1 - HANG_CARRY_SPLIT))
+                    (s - LEAD_IN_CARRY_SPLIT) / (1 - LEAD_IN_CARRY_SPLIT))
             if "implausible_motion" in artifacts:
                 spin = RotationMatrix.MakeZRotation(
                     2.2 * np.sin(np.pi * s))
