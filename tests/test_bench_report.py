@@ -52,7 +52,8 @@ def write_benchmark(out: Path):
     sessions = [
         {"started_unix": 1000.0, "ended_unix": 2800.0, "executor": "process",
          "workers": 2, "episodes_run": 20, "episodes_lost": 0, "grid": grid,
-         "started_at": "a", "ended_at": "b"},
+         "started_at": "a", "ended_at": "b",
+         "code": {"commit": "1f5fb2b" + "0" * 33, "dirty": True}},
         {"started_unix": 5000.0, "ended_unix": 5600.0, "executor": "ray",
          "workers": 2, "episodes_run": 4, "episodes_lost": 0,
          "grid": dict(grid, severities=["clean"], seeds=[0, 1]),
@@ -122,6 +123,11 @@ class TestReport(unittest.TestCase):
                           "7/10 [0.40, 0.89] |", markdown)
             # 24 episodes in 1800 s + 600 s of sessions.
             self.assertIn("**36.0 episodes per hour**", markdown)
+            # Each session says which code ran it (the second predates
+            # the record).
+            self.assertIn("| 2 | 20 | 1800 | 40.0 | 1f5fb2b+changes |",
+                          markdown)
+            self.assertIn("| 2 | 4 | 600 | 24.0 | ? |", markdown)
             self.assertAlmostEqual(report["throughput"]["episodes_per_hour"],
                                    36.0)
             self.assertIn("`stacking_novaflow_default_9`: RuntimeError: "

@@ -51,6 +51,16 @@ CSV_COLUMNS = ("task", "method", "severity", "trials", "successes",
                "mean_episode_sim_wall_seconds", "raised")
 
 
+def _code_label(code) -> str:
+    """A session's code as the report names it: the short commit, with
+    '+changes' for a checkout with uncommitted changes; '?' if unknown."""
+    if not isinstance(code, dict) or not code.get("commit"):
+        version = code.get("package_version") if isinstance(code, dict) \
+            else None
+        return f"version {version}" if version else "?"
+    return code["commit"][:7] + ("+changes" if code.get("dirty") else "")
+
+
 def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple:
     """The Wilson score interval of a binomial proportion.
 
@@ -171,7 +181,8 @@ def build_report(out) -> dict:
            "episodes_per_hour": _per_hour(
                s.get("episodes_run", 0),
                s.get("ended_unix", s["started_unix"])
-               - s["started_unix"])}
+               - s["started_unix"]),
+           "code": _code_label(s.get("code"))}
         for s in sessions]
     if not sessions and episodes.records:
         # No run_meta.json: the span of the episodes themselves.
@@ -264,14 +275,15 @@ def format_markdown(report: dict) -> str:
                   "episodes per hour**.", ""]
         if throughput.get("sessions"):
             lines += ["| started | executor | workers | episodes | "
-                      "wall s | episodes/hour |",
-                      "|---|---|---:|---:|---:|---:|"]
+                      "wall s | episodes/hour | code |",
+                      "|---|---|---:|---:|---:|---:|---|"]
             for s in throughput["sessions"]:
                 lines.append(
                     f"| {s['started_at']} | {s['executor']} | "
                     f"{s['workers']} | {s['episodes_run']} | "
                     f"{s['wall_seconds']:.0f} | "
-                    f"{_number(s['episodes_per_hour'], 1)} |")
+                    f"{_number(s['episodes_per_hour'], 1)} | "
+                    f"{s['code']} |")
     if report["missing"]:
         lines += ["", f"## Missing: {len(report['missing'])} planned "
                       "episodes not recorded", "",
