@@ -117,7 +117,7 @@ Sorting:
 Search:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: cabinet
       file: package://novaplan_models/scene/cabinet.sdf
@@ -133,6 +133,8 @@ Search:
       default_free_body_pose: {block_blue: {translation: [0.455, 0.0875, 0.0434]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # FMB-like multi-object multi-stage assembly: the round, square and
 # hexagonal pegs into the red board, in the order the instruction gives. The
@@ -235,7 +237,7 @@ CupSaucer:
 OpenDrawer:
   directives:
   - add_directives:
-      file: package://novaplan_models/station.dmd.yaml
+      file: package://novaplan_models/station_front_camera.dmd.yaml
   - add_model:
       name: cabinet
       file: package://novaplan_models/scene/cabinet.sdf
@@ -251,6 +253,8 @@ OpenDrawer:
       default_free_body_pose: {block_orange: {translation: [0.40, 0.08, 0.1254]}}
   model_drivers: *task_drivers
   cameras: *task_cameras
+  backends:
+    video: !TwinVideoConfig {width: 848, height: 480}
 
 # NovaFlow's plant watering: tilt the blue watering can so its spout is
 # over the plant for a while (the task observes the episode).

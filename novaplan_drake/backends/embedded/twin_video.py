@@ -48,7 +48,11 @@ from pydrake.multibody.parsing import (
     ProcessModelDirectives,
 )
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import BodyIndex, ModelInstanceIndex
+from pydrake.multibody.tree import (
+    BodyIndex,
+    ModelInstanceIndex,
+    PrismaticJoint,
+)
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
@@ -242,6 +246,22 @@ class SceneObject:
     # The model's named frames (a rack's arm_root/arm_tip, a mug's
     # handle_opening), as poses in the object frame.
     frames_O: dict = dc.field(default_factory=dict)
+    # A body on a prismatic joint to the world (a drawer): the joint's
+    # axis in the world, its position and its limits (m); None otherwise.
+    slide_axis_W: np.ndarray | None = None
+    slide_position: float = 0.0
+    slide_limits: tuple = (0.0, 0.0)
+
+    @property
+    def slides(self) -> bool:
+        return self.slide_axis_W is not None
+
+    def slid_to(self, position: float) -> RigidTransform:
+        """Its pose with the joint at `position` (clamped to the limits)."""
+        position = float(np.clip(position, *self.slide_limits))
+        return RigidTransform(self.X_WO.rotation(), self.X_WO.translation()
+                              + (position - self.slide_position)
+                              * self.slide_axis_W)
 
     def frame_W(self, name: str) -> np.ndarray:
         """The world position of one of the object's named frames."""
@@ -292,6 +312,12 @@ class RolloutPlan:
     frame_times: np.ndarray  # the imagined time each frame shows
     warp: np.ndarray | None = None  # per frame 2x3 affine, or None
     goal_X_WO: RigidTransform | None = None
+    # Objects that ride along with the moved one (what lies in a drawer),
+    # by name: their pose in the moved object's frame at frame 0.
+    riders: dict = dc.field(default_factory=dict)
+
+    def rider_pose(self, name: str, k: int) -> RigidTransform:
+        return self.X_WO[k] @ self.riders[name]
 
 
 def _min_jerk(s):
@@ -460,6 +486,8 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
         raise ValueError(f"Action.target {action.target!r} is not an object "
                          f"of the scene (known: {sorted(objects)})")
     target = objects.get(action.target)
+    if obj.slides:
+        return slide_goal(action, obj)
     if is_hang(action, objects) and moved == action.track_object:
         return hang_goal_and_lead_in(obj, target)[0]
     if is_pour(action, objects) and moved == action.track_object:
@@ -623,17 +651,180 @@ def _push_posture_and_pose(obj: SceneObject, direction_W, finger: str):
     return X_WH, posture
 
 
+def _geometric_warp(T: int, generator) -> np.ndarray:
+    """Per-frame 2x3 affines of the geometric_warp artifact: a growing
+    zoom of 2-5 % and a turn of up to 0.05 rad by the last frame."""
+    warp = np.zeros((T, 2, 3))
+    amplitude = generator.uniform(0.02, 0.05)
+    angle = generator.uniform(-0.05, 0.05)
+    for k in range(T):
+        t = k / (T - 1)
+        scale = 1.0 + amplitude * t
+        c, d = np.cos(angle * t) * scale, np.sin(angle * t) * scale
+        warp[k] = [[c, -d, 0.0], [d, c, 0.0]]
+    return warp
+
+
+# A drawer opened by the twin slides to this share of its travel.
+SLIDE_OPEN_FRACTION = 0.85
+# The handle the hand pulls: the drawer's frame named so, and the size the
+# hand pinches it at (half-extents in the drawer frame, m).
+HANDLE_FRAME = "handle_centre"
+HANDLE_HALF_EXTENTS = (0.008, 0.04, 0.008)
+
+
+def slide_goal(action: Action, obj: SceneObject) -> RigidTransform:
+    """Where opening or closing puts a body on a slide."""
+    low, high = obj.slide_limits
+    if action.verb == "open":
+        return obj.slid_to(low + SLIDE_OPEN_FRACTION * (high - low))
+    if action.verb == "close":
+        return obj.slid_to(low)
+    raise ValueError(f"Action.verb {action.verb!r}: the twin only opens or "
+                     f"closes {obj.name!r} (it slides on a joint)")
+
+
+def _riders(obj: SceneObject, objects: dict) -> dict:
+    """The free objects whose centre is inside obj's bounding box (what a
+    drawer holds), as poses in obj's frame."""
+    X_OW = obj.X_WO.inverse()
+    riders = {}
+    for name, other in objects.items():
+        if name == obj.name or not other.movable:
+            continue
+        p_O = X_OW @ other.center_W()
+        if np.all(p_O >= obj.lower_O) and np.all(p_O <= obj.upper_O):
+            riders[name] = X_OW @ other.X_WO
+    return riders
+
+
+def _plan_slide(action: Action, objects: dict, X_WCamera: RigidTransform,
+                config: TwinVideoConfig, generator: np.random.Generator,
+                goal_override, draw_artifacts) -> RolloutPlan:
+    """A hand pulls (or pushes) a drawer along its slide by its handle.
+
+    Of the artifacts, those that make sense for a body on a joint are
+    drawn: a placement error changes how far it slides, the hand may
+    leave the view, the frames may jitter, the image may warp; the others
+    (a wrong object, telekinesis, an implausible turn) are not.
+    """
+    obj = objects[action.track_object]
+    probabilities = config.probabilities()
+    artifacts = []
+    if draw_artifacts:
+        for name in ARTIFACTS:
+            if generator.random() < probabilities[name] and name in (
+                    "placement_error", "hand_out_of_view", "temporal_jitter",
+                    "geometric_warp"):
+                artifacts.append(name)
+    X_WO_goal = goal_override if goal_override is not None else (
+        slide_goal(action, obj))
+    travel = float((X_WO_goal.translation() - obj.X_WO.translation())
+                   @ obj.slide_axis_W)
+    if "placement_error" in artifacts:
+        low, high = config.placement_error_range_m
+        travel -= np.sign(travel or 1.0) * generator.uniform(low, 2 * high)
+    X_WO_goal = obj.slid_to(obj.slide_position + travel)
+    # The hand pinches the handle across its bar, fingers behind it (on the
+    # drawer's side), thumb in front.
+    X_O_handle = obj.frames_O.get(HANDLE_FRAME, RigidTransform(
+        0.5 * (obj.lower_O + obj.upper_O)))
+    half = np.asarray(HANDLE_HALF_EXTENTS)
+    handle = SceneObject(HANDLE_FRAME, obj.X_WO @ X_O_handle, -half, half,
+                         movable=False)
+    x_H = -np.append(obj.slide_axis_W[:2], 0.0)
+    x_H = _unit(x_H) if np.linalg.norm(x_H) > 1e-9 else np.array(
+        [1.0, 0.0, 0.0])
+    z_H = np.array([0.0, 0.0, -1.0])
+    R_WH = RotationMatrix(np.column_stack([x_H, np.cross(z_H, x_H), z_H]))
+    X_WH_contact, posture_contact = _grasp_posture_and_pose(
+        handle, R_WH, half[0], generator)
+    posture_open = HandPosture.open(0.1, posture_contact.thumb_plane)
+    X_HO = X_WH_contact.inverse() @ obj.X_WO
+    X_WH_goal = X_WO_goal @ X_HO.inverse()
+    back = -x_H
+    X_WH_start = RigidTransform(R_WH, X_WH_contact.translation()
+                                + 0.15 * back + [0, 0, 0.2])
+    X_WH_pre = RigidTransform(R_WH, X_WH_contact.translation()
+                              + [0, 0, 0.05])
+    X_WH_end = RigidTransform(R_WH, X_WH_goal.translation()
+                              + 0.08 * back + [0, 0, 0.15])
+
+    T = config.num_frames
+    reach_end = int(round(T * generator.uniform(0.27, 0.33)))
+    close_end = reach_end + max(2, int(round(T * 0.1)))
+    carry_end = min(close_end + int(round(T * generator.uniform(0.37, 0.42))),
+                    T - 4)
+    release_end = min(carry_end + 3, T - 1)
+    X_WO, X_WH, postures, rendered = [obj.X_WO], [None], [posture_open], [
+        False]
+    for k in range(1, T):
+        if k <= reach_end:
+            s = _min_jerk((k - 1) / max(reach_end - 1, 1))
+            hand = (_interpolate(X_WH_start, X_WH_pre, s / 0.75) if s < 0.75
+                    else _interpolate(X_WH_pre, X_WH_contact,
+                                      (s - 0.75) / 0.25))
+            posture, object_pose = posture_open, obj.X_WO
+        elif k <= close_end:
+            s = (k - reach_end) / (close_end - reach_end)
+            hand, object_pose = X_WH_contact, obj.X_WO
+            posture = posture_open.interpolate(posture_contact, s)
+        elif k <= carry_end:
+            s = _min_jerk((k - close_end) / (carry_end - close_end))
+            object_pose = _interpolate(obj.X_WO, X_WO_goal, s)
+            hand, posture = object_pose @ X_HO.inverse(), posture_contact
+        elif k <= release_end:
+            s = (k - carry_end) / max(release_end - carry_end, 1)
+            object_pose, hand = X_WO_goal, X_WH_goal
+            posture = posture_contact.interpolate(posture_open, s)
+        else:
+            s = _min_jerk((k - release_end) / max(T - 1 - release_end, 1))
+            object_pose, posture = X_WO_goal, posture_open
+            hand = _interpolate(X_WH_goal, X_WH_end, s)
+        X_WO.append(object_pose)
+        X_WH.append(hand)
+        postures.append(posture)
+        rendered.append(True)
+    if "hand_out_of_view" in artifacts:
+        for k in range(max(1, reach_end - 3), min(T, close_end + 4)):
+            rendered[k] = False
+    frame_times = np.arange(T) / config.fps
+    if "temporal_jitter" in artifacts:
+        order = np.clip(np.round(np.arange(T) + generator.normal(
+            0, 1.2, T)).astype(int), 0, T - 1)
+        order = np.maximum.accumulate(order)
+        order[0] = 0
+        X_WO = [X_WO[i] for i in order]
+        X_WH = [X_WH[i] for i in order]
+        postures = [postures[i] for i in order]
+        rendered = [rendered[i] for i in order]
+        frame_times = frame_times[order]
+    warp = (_geometric_warp(T, generator) if "geometric_warp" in artifacts
+            else None)
+    return RolloutPlan(moved_object=obj.name, X_WO=X_WO, X_WH=X_WH,
+                       postures=postures, hand_rendered=rendered,
+                       contact_finger="index", artifacts=artifacts,
+                       frame_times=frame_times, warp=warp,
+                       goal_X_WO=X_WO_goal, riders=_riders(obj, objects))
+
+
 def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                  config: TwinVideoConfig, generator: np.random.Generator,
                  goal_override: RigidTransform | None = None,
                  contact_finger: str = "index",
                  draw_artifacts: bool = True) -> RolloutPlan:
     """The imagined motion of one rollout (pure; no rendering)."""
-    if action.track_object not in objects or not objects[
-            action.track_object].movable:
-        raise ValueError(f"Action.track_object {action.track_object!r} is "
-                         f"not a movable object of the scene (movable: "
-                         f"{sorted(n for n, o in objects.items() if o.movable)})")
+    if action.track_object not in objects or not (
+            objects[action.track_object].movable
+            or objects[action.track_object].slides):
+        raise ValueError(
+            f"Action.track_object {action.track_object!r} is not a movable "
+            f"object of the scene (movable: "
+            f"{sorted(n for n, o in objects.items() if o.movable)}; on "
+            f"slides: {sorted(n for n, o in objects.items() if o.slides)})")
+    if objects[action.track_object].slides:
+        return _plan_slide(action, objects, X_WCamera, config, generator,
+                           goal_override, draw_artifacts)
     probabilities = config.probabilities()
     artifacts = []
     if draw_artifacts:
@@ -842,16 +1033,8 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         postures = [postures[i] for i in order]
         rendered = [rendered[i] for i in order]
         frame_times = frame_times[order]
-    warp = None
-    if "geometric_warp" in artifacts:
-        warp = np.zeros((T, 2, 3))
-        amplitude = generator.uniform(0.02, 0.05)
-        angle = generator.uniform(-0.05, 0.05)
-        for k in range(T):
-            s = k / (T - 1)
-            scale = 1.0 + amplitude * s
-            c, d = np.cos(angle * s) * scale, np.sin(angle * s) * scale
-            warp[k] = [[c, -d, 0.0], [d, c, 0.0]]
+    warp = (_geometric_warp(T, generator) if "geometric_warp" in artifacts
+            else None)
     return RolloutPlan(moved_object=moved, X_WO=X_WO, X_WH=X_WH,
                        postures=postures, hand_rendered=rendered,
                        contact_finger=contact_finger if pushing else "index",
@@ -860,6 +1043,18 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
 
 
 # ----- rendering ----------------------------------------------------------
+
+
+def _slide_joint(plant, instance, body):
+    """The prismatic joint that holds `body` to the world, or None."""
+    for index in plant.GetJointIndices(instance):
+        joint = plant.get_joint(index)
+        if (isinstance(joint, PrismaticJoint)
+                and joint.child_body().index() == body.index()
+                and joint.parent_body().index()
+                == plant.world_body().index()):
+            return joint
+    return None
 
 
 def _named_frames(plant, instance, body) -> dict:
@@ -908,6 +1103,7 @@ class TwinScene:
         inspector = scene_graph.model_inspector()
         self.objects_geometry = {}
         self.objects_frames = {}
+        self.objects_slides = {}  # name -> its PrismaticJoint to the world
         for index in range(plant.num_model_instances()):
             instance = ModelInstanceIndex(index)
             name = plant.GetModelInstanceName(instance)
@@ -923,6 +1119,9 @@ class TwinScene:
                     plant, inspector, body))
                 self.objects_frames[name] = _named_frames(plant, instance,
                                                           body)
+                slide = _slide_joint(plant, instance, body)
+                if slide is not None:
+                    self.objects_slides[name] = slide
         # Labels: Drake's MultibodyPlant labels each body by its index.
         self.label_names = {}
         for index in range(plant.num_bodies()):
@@ -943,13 +1142,35 @@ class TwinScene:
     def objects(self) -> dict:
         result = {}
         for name, (body, lower, upper) in self.objects_geometry.items():
+            slide = {}
+            joint = self.objects_slides.get(name)
+            if joint is not None:
+                X_WF = joint.frame_on_parent().CalcPoseInWorld(
+                    self.plant_context)
+                slide = dict(
+                    slide_axis_W=X_WF.rotation() @ joint.translation_axis(),
+                    slide_position=float(joint.get_translation(
+                        self.plant_context)),
+                    slide_limits=(float(joint.position_lower_limits()[0]),
+                                  float(joint.position_upper_limits()[0])))
             result[name] = SceneObject(name, self.plant.EvalBodyPoseInWorld(
                 self.plant_context, body), lower, upper,
-                body.is_floating_base_body(), self.objects_frames[name])
+                body.is_floating_base_body(), self.objects_frames[name],
+                **slide)
         return result
 
     def set_object_pose(self, name: str, X_WO: RigidTransform):
         body = self.objects_geometry[name][0]
+        joint = self.objects_slides.get(name)
+        if joint is not None:
+            # On its slide: the joint position that puts it nearest X_WO.
+            obj = self.objects()[name]
+            position = obj.slide_position + float(
+                (X_WO.translation() - obj.X_WO.translation())
+                @ obj.slide_axis_W)
+            joint.set_translation(self.plant_context, float(np.clip(
+                position, *obj.slide_limits)))
+            return
         if not body.is_floating_base_body():
             raise ValueError(f"the twin cannot move {name!r}: it is welded "
                              f"in the scene")
@@ -1147,8 +1368,11 @@ class TwinVideoGenerator:
                 keypoints_C[k] = p_C
                 uv = (K @ p_C.T).T
                 keypoints_px[k] = uv[:, :2] / uv[:, 2:3]
-        # Put the moved object back where the scene has it.
+        # Put the moved object (and what rode on it) back where the scene
+        # has it.
         scene.set_object_pose(plan.moved_object, original)
+        for name in plan.riders:
+            scene.set_object_pose(name, plan.rider_pose(name, 0))
         keypoints_px_image = keypoints_px
         if plan.warp is not None:
             frames, keypoints_px_image = _apply_warp_to_frames(
@@ -1187,6 +1411,8 @@ class TwinVideoGenerator:
     @staticmethod
     def _pose_frame(scene, plan, k):
         scene.set_object_pose(plan.moved_object, plan.X_WO[k])
+        for name in plan.riders:
+            scene.set_object_pose(name, plan.rider_pose(name, k))
         scene.set_hand(plan.X_WH[k] if plan.hand_rendered[k] else None,
                        plan.postures[k])
 
@@ -1211,6 +1437,8 @@ class TwinVideoGenerator:
                 visible[k] = self._keypoint_visibility(
                     keypoints_C[k], keypoints_px[k], depth[k])
         scene.set_object_pose(plan.moved_object, original)
+        for name in plan.riders:
+            scene.set_object_pose(name, plan.rider_pose(name, 0))
         hand_mask = np.isin(labels, scene.hand_labels)
         if plan.warp is not None:
             depth, labels, hand_mask = _apply_warp_to_hidden(
@@ -1234,7 +1462,9 @@ class TwinVideoGenerator:
 
     def _remember(self, last_frame, plan: RolloutPlan, overrides=None):
         self._memory[_frame_key(last_frame)] = {
-            **(overrides or {}), plan.moved_object: plan.X_WO[-1]}
+            **(overrides or {}), plan.moved_object: plan.X_WO[-1],
+            **{name: plan.rider_pose(name, len(plan.X_WO) - 1)
+               for name in plan.riders}}
         while len(self._memory) > self._config.memory_size:
             self._memory.popitem(last=False)
 
