@@ -651,6 +651,17 @@ def _push_posture_and_pose(obj: SceneObject, direction_W, finger: str):
     return X_WH, posture
 
 
+def _temporal_jitter_order(T: int, generator) -> np.ndarray:
+    """The frames the temporal_jitter artifact shows, in order: each frame
+    index moved by a normal draw (1.2 frames), never going back, frame 0
+    kept."""
+    order = np.clip(np.round(np.arange(T) + generator.normal(
+        0, 1.2, T)).astype(int), 0, T - 1)
+    order = np.maximum.accumulate(order)
+    order[0] = 0
+    return order
+
+
 def _geometric_warp(T: int, generator) -> np.ndarray:
     """Per-frame 2x3 affines of the geometric_warp artifact: a growing
     zoom of 2-5 % and a turn of up to 0.05 rad by the last frame."""
@@ -790,14 +801,10 @@ def _plan_slide(action: Action, objects: dict, X_WCamera: RigidTransform,
             rendered[k] = False
     frame_times = np.arange(T) / config.fps
     if "temporal_jitter" in artifacts:
-        order = np.clip(np.round(np.arange(T) + generator.normal(
-            0, 1.2, T)).astype(int), 0, T - 1)
-        order = np.maximum.accumulate(order)
-        order[0] = 0
-        X_WO = [X_WO[i] for i in order]
-        X_WH = [X_WH[i] for i in order]
-        postures = [postures[i] for i in order]
-        rendered = [rendered[i] for i in order]
+        order = _temporal_jitter_order(T, generator)
+        X_WO, X_WH, postures, rendered = (
+            [values[i] for i in order]
+            for values in (X_WO, X_WH, postures, rendered))
         frame_times = frame_times[order]
     warp = (_geometric_warp(T, generator) if "geometric_warp" in artifacts
             else None)
@@ -1021,10 +1028,7 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
     frame_times = np.arange(T) / config.fps
     if "temporal_jitter" in artifacts:
         # Frames repeat and skip, and the object shakes a few millimetres.
-        order = np.clip(np.round(np.arange(T) + generator.normal(
-            0, 1.2, T)).astype(int), 0, T - 1)
-        order = np.maximum.accumulate(order)
-        order[0] = 0
+        order = _temporal_jitter_order(T, generator)
         X_WO = [RigidTransform(X_WO[i].rotation(), X_WO[i].translation()
                                + (generator.normal(0, 0.004, 3)
                                   if i > close_end else 0.0))
