@@ -676,6 +676,37 @@ def _geometric_warp(T: int, generator) -> np.ndarray:
     return warp
 
 
+# The kinds of object a target's name may call a container by: a
+# vision-language model says "the yellow bin" for the yellow slot.
+CONTAINER_KINDS = ("bin", "slot", "box", "container", "tray")
+
+
+def resolve_scene_name(name: str, scene_names) -> str:
+    """The scene's name for an action's object: itself when the scene has
+    it, else for a container "<kind>_<colour>" the scene's one container
+    of that colour under another kind; unchanged if there is none or more
+    than one (the caller's error then names it)."""
+    names = set(scene_names)
+    if not name or name in names:
+        return name
+    kind, _, colour = name.partition("_")
+    if kind not in CONTAINER_KINDS or not colour:
+        return name
+    matches = [other for other in names
+               if other.partition("_")[0] in CONTAINER_KINDS
+               and other.partition("_")[2] == colour]
+    return matches[0] if len(matches) == 1 else name
+
+
+def resolve_scene_names(action: Action, scene_names) -> Action:
+    """The action with its target in the scene's names (the object it
+    moves must be named exactly: the grounding segments it by name)."""
+    target = resolve_scene_name(action.target, scene_names)
+    if target == action.target:
+        return action
+    return dc.replace(action, target=target)
+
+
 # A drawer opened by the twin slides to this share of its travel.
 SLIDE_OPEN_FRACTION = 0.85
 # The handle the hand pulls: the drawer's frame named so, and the size the
@@ -1260,6 +1291,9 @@ class TwinVideoGenerator:
                                                       config.height)
         scene = self._scene(intrinsics, first_frame.X_WC)
         snapshot = self._snapshot_source()
+        # The prompt's words for a target ("the yellow bin") may name the
+        # scene's container by another kind ("slot_yellow").
+        action = resolve_scene_names(action, scene.objects_geometry)
         # Imagining from one of its own final frames (a planner's beam
         # search looks ahead this way): start from the state it imagined.
         overrides = self._memory.get(_frame_key(first_frame.rgb), {})
