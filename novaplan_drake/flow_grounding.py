@@ -1538,24 +1538,20 @@ def carry_obstacles(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     """The obstacles the gripper must also miss while it carries the object
     to where the path ends.
 
-    The observed obstacles, less what the object is set down on or into
-    at the end of the path: the points under the object's final footprint
-    (up to a few mm above its final bottom) and those within
-    `carry_exclusion_m` of its final cloud (a rack's arm through a handle,
-    a bin's floor). What is left beside the object at its goal (a bin's
-    walls, the rack's arm beside a mug) the fingers must not sweep through.
+    The observed obstacles beside the object at its goal, at the heights
+    it occupies there (a bin's walls, the rack's arm beside a mug): not
+    what lies below its final bottom (what it is set on, whatever the
+    placement's offset: the fingers reach at most a fingertip below the
+    object, and the first check covers the start), nor what is within
+    `carry_exclusion_m` of its final cloud (a rack's arm through a
+    handle).
     """
     if obstacles_W.shape[0] == 0 or object_points_W.shape[0] == 0:
         return obstacles_W
     X_end_start = X_WO_end.multiply(X_WO_start.inverse())
     final_W = X_end_start.multiply(object_points_W.T).T
-    centre = np.median(final_W[:, :2], axis=0)
-    footprint = float(np.max(np.linalg.norm(final_W[:, :2] - centre,
-                                            axis=1)))
-    under = ((np.linalg.norm(obstacles_W[:, :2] - centre, axis=1)
-              <= footprint + config.carry_exclusion_m)
-             & (obstacles_W[:, 2] <= np.min(final_W[:, 2])
-                + config.carry_exclusion_m))
+    under = obstacles_W[:, 2] <= (np.min(final_W[:, 2])
+                                  + config.carry_exclusion_m)
     distance, _ = cKDTree(final_W).query(obstacles_W, k=1)
     return obstacles_W[~under & (distance > config.carry_exclusion_m)]
 

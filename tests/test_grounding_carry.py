@@ -49,12 +49,12 @@ def _table():
 def _wall_beside_goal_in_x():
     # 2 cm beyond the cube's +x face at the goal, 6 cm long in y.
     return _grid([GOAL[0] + 0.045], np.arange(0.17, 0.231, 0.005),
-                 np.arange(0.005, 0.15, 0.005))
+                 np.arange(0.01, 0.15, 0.005))
 
 
 def _wall_beside_goal_in_y():
     return _grid(np.arange(0.47, 0.531, 0.005), [GOAL[1] + 0.045],
-                 np.arange(0.005, 0.15, 0.005))
+                 np.arange(0.01, 0.15, 0.005))
 
 
 def _path():
@@ -130,8 +130,13 @@ def test_what_the_object_is_set_on_is_not_an_obstacle():
     kept = carry_obstacles(_cube_points(START), obstacles,
                            RigidTransform(START), RigidTransform(GOAL),
                            CONFIG)
-    footprint = np.linalg.norm(kept[:, :2] - GOAL[:2], axis=1) < 0.035
-    assert not np.any(footprint & (kept[:, 2] < HALF))
+    assert not np.any(kept[:, 2] < 0.005)
+    # Set down 2 cm off the block below (a placement's offset): the
+    # block's edge outside the footprint is still below, not beside.
+    offset_goal = RigidTransform(GOAL + [0.02, 0.0, 0.0])
+    assert len(carry_obstacles(_cube_points(START), below,
+                               RigidTransform(START), offset_goal,
+                               CONFIG)) == 0
     assert len(kept) >= len(wall)
     assert {tuple(p) for p in wall} <= {tuple(p) for p in kept}
     # And a grasp's closed fingers beside the stacked block don't count it.
