@@ -327,6 +327,12 @@ class FlowGroundingConfig:
     # The carry sweep (carry_obstacles): scene points within this of the
     # object's final cloud, or under it, are what it is set on, m.
     carry_exclusion_m: float = 0.005
+    # The actions whose grasp choice prefers a clean carry sweep: those
+    # that bring the object beside something at its goal (a mug onto a
+    # rack's arm). For placing on or into something it was measured to
+    # hurt (stacking seed 0: 0 layers with it, 4 without; it preferred
+    # wider grasps that slipped).
+    carry_sweep_verbs: tuple = ("hang",)
     # Scene cloud voxel size, m.
     scene_voxel_m: float = 0.005
 
@@ -1615,7 +1621,8 @@ def observation_scene_cloud(observation: Observation, centre_W: np.ndarray,
 
 def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                  X_WO_path, proposer, config: FlowGroundingConfig,
-                 arm_model=None, seconds: dict | None = None) -> GraspChoice:
+                 arm_model=None, seconds: dict | None = None,
+                 carry_sweep: bool = True) -> GraspChoice:
     """The best grasp that works along the whole object path.
 
     The proposer's candidates (best first), each also tried turned half a
@@ -1642,8 +1649,9 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     else:
         obstacles = scene_points_W
     obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
-    carry_points = carry_obstacles(object_points_W, obstacles, X_WO0,
-                                   X_WO_path[-1], config)
+    carry_points = (carry_obstacles(object_points_W, obstacles, X_WO0,
+                                    X_WO_path[-1], config) if carry_sweep
+                    else np.zeros((0, 3)))
     carry_tree = cKDTree(carry_points) if carry_points.shape[0] else None
     rejections = []
     half_turn = RigidTransform(RotationMatrix.MakeZRotation(math.pi))
@@ -2355,8 +2363,10 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
     scene_points_W = observation_scene_cloud(
         observation, X_WO0.translation(), path_span + 0.3,
         config.scene_voxel_m)
-    grasp = select_grasp(object_points_W, scene_points_W, X_WO_path,
-                         proposer, config, arm_model, result.seconds)
+    grasp = select_grasp(
+        object_points_W, scene_points_W, X_WO_path, proposer, config,
+        arm_model, result.seconds,
+        carry_sweep=reference.action.verb in config.carry_sweep_verbs)
     _timed(result.seconds, "grasp", clock)
     quality["grasp"] = {
         "success": grasp.success, "reason": grasp.reason,

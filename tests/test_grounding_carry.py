@@ -102,6 +102,17 @@ def test_the_grasp_that_misses_the_wall_at_the_goal_wins():
     assert any("sweeps through" in r for r in choice.rejections)
 
 
+def test_the_sweep_applies_to_hanging_only_by_default():
+    # Placing on or into something keeps the proposer's order (the sweep
+    # was measured to hurt stacking); hanging prefers the clean sweep.
+    assert FlowGroundingConfig().carry_sweep_verbs == ("hang",)
+    scene = np.vstack([_table(), _wall_beside_goal_in_x()])
+    choice = select_grasp(_cube_points(START), scene, _path(), PROPOSER,
+                          CONFIG, carry_sweep=False)
+    assert choice.success and choice.score == pytest.approx(0.9)
+    assert not any("sweeps" in r for r in choice.rejections)
+
+
 def test_without_the_wall_the_best_grasp_is_kept():
     choice = select_grasp(_cube_points(START), _table(), _path(), PROPOSER,
                           CONFIG)

@@ -353,7 +353,9 @@ def plot_success(path: Path, rows: list):
                         yerr=[low_errors, high_errors], capsize=3)
         axes.bar_label(bars, labels=labels, fontsize=7, padding=2)
     axes.set_xticks(range(len(groups)))
-    axes.set_xticklabels(["\n".join(group) for group in groups])
+    # Task names are long: turned, so that a dozen groups stay readable.
+    axes.set_xticklabels(["\n".join(group) for group in groups],
+                         rotation=30, ha="right")
     axes.set_ylim(0.0, 1.15)
     axes.set_ylabel("success rate (95% Wilson)")
     axes.set_title("Success by task and method")
