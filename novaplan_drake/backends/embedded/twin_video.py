@@ -651,6 +651,51 @@ def _push_posture_and_pose(obj: SceneObject, direction_W, finger: str):
     return X_WH, posture
 
 
+def _phase_frames(T, phase_ends, X_WO_start, X_WO_goal, X_HO, hand_poses,
+                  posture_open, posture_contact, carry_pose):
+    """Per-frame (object poses, hand poses, postures, hand drawn) of a
+    reach, close, carry, release and retreat.
+
+    phase_ends: the last frames of the reach, the close, the carry and the
+    release; hand_poses: the hand's start, pre-contact, contact, goal and
+    end poses; carry_pose(k, s): the object's pose at carry frame k, s in
+    [0, 1] the carry's min-jerk progress (the hand holds it by X_HO).
+    Frame 0 is the conditioning image: no hand.
+    """
+    reach_end, close_end, carry_end, release_end = phase_ends
+    X_WH_start, X_WH_pre, X_WH_contact, X_WH_goal, X_WH_end = hand_poses
+    X_WO, X_WH, postures, rendered = [X_WO_start], [None], [posture_open], [
+        False]
+    for k in range(1, T):
+        if k <= reach_end:
+            s = _min_jerk((k - 1) / max(reach_end - 1, 1))
+            hand = (_interpolate(X_WH_start, X_WH_pre, s / 0.75) if s < 0.75
+                    else _interpolate(X_WH_pre, X_WH_contact,
+                                      (s - 0.75) / 0.25))
+            posture, object_pose = posture_open, X_WO_start
+        elif k <= close_end:
+            s = (k - reach_end) / (close_end - reach_end)
+            hand, object_pose = X_WH_contact, X_WO_start
+            posture = posture_open.interpolate(posture_contact, s)
+        elif k <= carry_end:
+            s = _min_jerk((k - close_end) / (carry_end - close_end))
+            object_pose = carry_pose(k, s)
+            hand, posture = object_pose @ X_HO.inverse(), posture_contact
+        elif k <= release_end:
+            s = (k - carry_end) / max(release_end - carry_end, 1)
+            object_pose, hand = X_WO_goal, X_WH_goal
+            posture = posture_contact.interpolate(posture_open, s)
+        else:
+            s = _min_jerk((k - release_end) / max(T - 1 - release_end, 1))
+            object_pose, posture = X_WO_goal, posture_open
+            hand = _interpolate(X_WH_goal, X_WH_end, s)
+        X_WO.append(object_pose)
+        X_WH.append(hand)
+        postures.append(posture)
+        rendered.append(True)
+    return X_WO, X_WH, postures, rendered
+
+
 def _temporal_jitter_order(T: int, generator) -> np.ndarray:
     """The frames the temporal_jitter artifact shows, in order: each frame
     index moved by a normal draw (1.2 frames), never going back, frame 0
@@ -798,35 +843,11 @@ def _plan_slide(action: Action, objects: dict, X_WCamera: RigidTransform,
     carry_end = min(close_end + int(round(T * generator.uniform(0.37, 0.42))),
                     T - 4)
     release_end = min(carry_end + 3, T - 1)
-    X_WO, X_WH, postures, rendered = [obj.X_WO], [None], [posture_open], [
-        False]
-    for k in range(1, T):
-        if k <= reach_end:
-            s = _min_jerk((k - 1) / max(reach_end - 1, 1))
-            hand = (_interpolate(X_WH_start, X_WH_pre, s / 0.75) if s < 0.75
-                    else _interpolate(X_WH_pre, X_WH_contact,
-                                      (s - 0.75) / 0.25))
-            posture, object_pose = posture_open, obj.X_WO
-        elif k <= close_end:
-            s = (k - reach_end) / (close_end - reach_end)
-            hand, object_pose = X_WH_contact, obj.X_WO
-            posture = posture_open.interpolate(posture_contact, s)
-        elif k <= carry_end:
-            s = _min_jerk((k - close_end) / (carry_end - close_end))
-            object_pose = _interpolate(obj.X_WO, X_WO_goal, s)
-            hand, posture = object_pose @ X_HO.inverse(), posture_contact
-        elif k <= release_end:
-            s = (k - carry_end) / max(release_end - carry_end, 1)
-            object_pose, hand = X_WO_goal, X_WH_goal
-            posture = posture_contact.interpolate(posture_open, s)
-        else:
-            s = _min_jerk((k - release_end) / max(T - 1 - release_end, 1))
-            object_pose, posture = X_WO_goal, posture_open
-            hand = _interpolate(X_WH_goal, X_WH_end, s)
-        X_WO.append(object_pose)
-        X_WH.append(hand)
-        postures.append(posture)
-        rendered.append(True)
+    X_WO, X_WH, postures, rendered = _phase_frames(
+        T, (reach_end, close_end, carry_end, release_end), obj.X_WO,
+        X_WO_goal, X_HO, (X_WH_start, X_WH_pre, X_WH_contact, X_WH_goal,
+                          X_WH_end), posture_open, posture_contact,
+        lambda k, s: _interpolate(obj.X_WO, X_WO_goal, s))
     if "hand_out_of_view" in artifacts:
         for k in range(max(1, reach_end - 3), min(T, close_end + 4)):
             rendered[k] = False
@@ -986,65 +1007,31 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                               X_WH_goal.translation() + 0.12 * back
                               + [0, 0, 0.16])
 
-    X_WO, X_WH, postures, rendered = [], [], [], []
-    for k in range(T):
-        if k == 0:
-            X_WO.append(obj.X_WO)
-            X_WH.append(None)
-            postures.append(posture_open)
-            rendered.append(False)
-            continue
-        if k <= reach_end:
-            s = _min_jerk((k - 1) / max(reach_end - 1, 1))
-            if s < 0.75:
-                hand = _interpolate(X_WH_start, X_WH_pre, s / 0.75)
-            else:
-                hand = _interpolate(X_WH_pre, X_WH_contact,
-                                    (s - 0.75) / 0.25)
-            posture = posture_open
-            object_pose = obj.X_WO
-        elif k <= close_end:
-            s = (k - reach_end) / (close_end - reach_end)
-            hand = X_WH_contact
-            posture = posture_open.interpolate(posture_contact, s)
-            object_pose = obj.X_WO
-        elif k <= carry_end:
-            s = _min_jerk((k - close_end) / (carry_end - close_end))
-            if pour_keys is not None:
-                object_pose = _pour_pose_at(k, pour_keys, obj.X_WO, X_pre,
-                                            X_pour, X_WO_goal, lift)
-            elif X_WO_lead_in is None:
-                object_pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
-            elif s < LEAD_IN_CARRY_SPLIT:
-                # Up and over to the lead-in, ending level (no lift bump
-                # at the arm), then along the arm.
-                object_pose = _interpolate(obj.X_WO, X_WO_lead_in,
-                                           s / LEAD_IN_CARRY_SPLIT)
-            else:
-                object_pose = _interpolate(
-                    X_WO_lead_in, X_WO_goal,
-                    (s - LEAD_IN_CARRY_SPLIT) / (1 - LEAD_IN_CARRY_SPLIT))
-            if "implausible_motion" in artifacts:
-                spin = RotationMatrix.MakeZRotation(
-                    2.2 * np.sin(np.pi * s))
-                object_pose = RigidTransform(
-                    spin @ object_pose.rotation(), object_pose.translation())
-            hand = object_pose @ X_HO.inverse()
-            posture = posture_contact
-        elif k <= release_end:
-            s = (k - carry_end) / max(release_end - carry_end, 1)
-            object_pose = X_WO_goal
-            hand = X_WH_goal
-            posture = posture_contact.interpolate(posture_open, s)
+    def carry_pose(k, s):
+        if pour_keys is not None:
+            pose = _pour_pose_at(k, pour_keys, obj.X_WO, X_pre, X_pour,
+                                 X_WO_goal, lift)
+        elif X_WO_lead_in is None:
+            pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
+        elif s < LEAD_IN_CARRY_SPLIT:
+            # Up and over to the lead-in, ending level (no lift bump at
+            # the arm), then along the last stretch.
+            pose = _interpolate(obj.X_WO, X_WO_lead_in,
+                                s / LEAD_IN_CARRY_SPLIT)
         else:
-            s = _min_jerk((k - release_end) / max(T - 1 - release_end, 1))
-            object_pose = X_WO_goal
-            hand = _interpolate(X_WH_goal, X_WH_end, s)
-            posture = posture_open
-        X_WO.append(object_pose)
-        X_WH.append(hand)
-        postures.append(posture)
-        rendered.append(True)
+            pose = _interpolate(
+                X_WO_lead_in, X_WO_goal,
+                (s - LEAD_IN_CARRY_SPLIT) / (1 - LEAD_IN_CARRY_SPLIT))
+        if "implausible_motion" in artifacts:
+            spin = RotationMatrix.MakeZRotation(2.2 * np.sin(np.pi * s))
+            pose = RigidTransform(spin @ pose.rotation(), pose.translation())
+        return pose
+
+    X_WO, X_WH, postures, rendered = _phase_frames(
+        T, (reach_end, close_end, carry_end, release_end), obj.X_WO,
+        X_WO_goal, X_HO, (X_WH_start, X_WH_pre, X_WH_contact, X_WH_goal,
+                          X_WH_end), posture_open, posture_contact,
+        carry_pose)
 
     if "telekinesis" in artifacts:
         # The hand mimes the motion 12 cm above and behind: the object moves
