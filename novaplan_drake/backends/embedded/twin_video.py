@@ -1162,31 +1162,32 @@ class TwinScene:
                     plant.SetPositions(self.plant_context, instance, q)
 
     def objects(self) -> dict:
-        result = {}
-        for name, (body, lower, upper) in self.objects_geometry.items():
-            slide = {}
-            joint = self.objects_slides.get(name)
-            if joint is not None:
-                X_WF = joint.frame_on_parent().CalcPoseInWorld(
-                    self.plant_context)
-                slide = dict(
-                    slide_axis_W=X_WF.rotation() @ joint.translation_axis(),
-                    slide_position=float(joint.get_translation(
-                        self.plant_context)),
-                    slide_limits=(float(joint.position_lower_limits()[0]),
-                                  float(joint.position_upper_limits()[0])))
-            result[name] = SceneObject(name, self.plant.EvalBodyPoseInWorld(
-                self.plant_context, body), lower, upper,
-                body.is_floating_base_body(), self.objects_frames[name],
-                **slide)
-        return result
+        return {name: self.scene_object(name)
+                for name in self.objects_geometry}
+
+    def scene_object(self, name: str) -> SceneObject:
+        """One object as posed now."""
+        body, lower, upper = self.objects_geometry[name]
+        slide = {}
+        joint = self.objects_slides.get(name)
+        if joint is not None:
+            X_WF = joint.frame_on_parent().CalcPoseInWorld(self.plant_context)
+            slide = dict(
+                slide_axis_W=X_WF.rotation() @ joint.translation_axis(),
+                slide_position=float(joint.get_translation(
+                    self.plant_context)),
+                slide_limits=(float(joint.position_lower_limits()[0]),
+                              float(joint.position_upper_limits()[0])))
+        return SceneObject(name, self.plant.EvalBodyPoseInWorld(
+            self.plant_context, body), lower, upper,
+            body.is_floating_base_body(), self.objects_frames[name], **slide)
 
     def set_object_pose(self, name: str, X_WO: RigidTransform):
         body = self.objects_geometry[name][0]
         joint = self.objects_slides.get(name)
         if joint is not None:
             # On its slide: the joint position that puts it nearest X_WO.
-            obj = self.objects()[name]
+            obj = self.scene_object(name)
             position = obj.slide_position + float(
                 (X_WO.translation() - obj.X_WO.translation())
                 @ obj.slide_axis_W)
@@ -1382,7 +1383,7 @@ class TwinVideoGenerator:
         keypoints_px = np.zeros((T, 21, 2))
         X_CW = scene.X_WC.inverse()
         K = scene.intrinsics.matrix()
-        original = scene.objects()[plan.moved_object].X_WO
+        original = scene.scene_object(plan.moved_object).X_WO
         for k in range(T):
             self._pose_frame(scene, plan, k)
             frames[k] = scene.render_rgb()
@@ -1450,7 +1451,7 @@ class TwinVideoGenerator:
             scene.pose_snapshot(snapshot)
         for name, X_WO in (overrides or {}).items():
             scene.set_object_pose(name, X_WO)
-        original = scene.objects()[plan.moved_object].X_WO
+        original = scene.scene_object(plan.moved_object).X_WO
         depth = np.zeros((T, height, width), dtype=np.float32)
         labels = np.zeros((T, height, width), dtype=np.int32)
         visible = np.zeros((T, 21), dtype=bool)
