@@ -10,6 +10,11 @@ reads the sentences this project's planners and users write:
     push|poke|nudge the <object> [toward|towards|to|onto|into the <target>]
     pick up|lift the <object>
     open|close the <object>
+    hang the <object> on|onto|over the <target>
+    water the <target> with|using the <object>
+    pour [water] over|on|onto|into the <target> with|using the <object>
+    pick up|lift the <object> and pour [water] over|on|onto|into the
+        <target>
 
 It raises ActionParseError naming the sentence and what was not understood.
 """
@@ -39,6 +44,7 @@ _RELATIONS = [
 ]
 _PLACE_VERBS = ("put", "place", "move", "stack", "set", "insert", "drop")
 _PUSH_VERBS = ("push", "poke", "nudge", "slide")
+_OTHER_VERBS = ("pick up", "open", "close", "hang", "water", "pour")
 
 
 def _words(phrase: str) -> list[str]:
@@ -70,11 +76,36 @@ def resolve_object_name(phrase: str, object_names) -> str:
     return matches[0][1]
 
 
+_POUR_FORMS = (
+    re.compile(r"^water (?:the )?(?P<target>.+?) (?:with|using) "
+               r"(?P<object>.+)$"),
+    re.compile(r"^pour(?: water)? (?:over|on|onto|into) (?:the )?"
+               r"(?P<target>.+?) (?:with|using) (?P<object>.+)$"),
+    re.compile(r"^(?:pick up|lift|take|grasp) (?P<object>.+?) and pour"
+               r"(?: water)? (?:over|on|onto|into) (?P<target>.+)$"),
+)
+
+
 def parse_action_text(text: str, object_names) -> Action:
     """Reads a sub-goal sentence into an Action with structured fields."""
     sentence = " ".join(text.strip().rstrip(".").lower().split())
     if not sentence:
         raise ActionParseError("empty action text")
+    for form in _POUR_FORMS:
+        match = form.match(sentence)
+        if match:
+            name = resolve_object_name(match.group("object"), object_names)
+            target = resolve_object_name(match.group("target"),
+                                         object_names)
+            return Action(text=text, track_object=name, verb="pour",
+                          object=name, target=target, relation="over")
+    match = re.match(r"^hang (?P<object>.+?) (?:on|onto|over|from) "
+                     r"(?P<target>.+)$", sentence)
+    if match:
+        name = resolve_object_name(match.group("object"), object_names)
+        target = resolve_object_name(match.group("target"), object_names)
+        return Action(text=text, track_object=name, verb="hang",
+                      object=name, target=target, relation="on")
     match = re.match(r"^(pick up|lift|pick|grasp|grab)\s+(.+)$", sentence)
     if match:
         name = resolve_object_name(match.group(2), object_names)
@@ -111,4 +142,4 @@ def parse_action_text(text: str, object_names) -> Action:
             f"'{first} the <object> on/in/next to ... the <target>'")
     raise ActionParseError(
         f"cannot read {text!r}: it should start with one of "
-        f"{_PLACE_VERBS + _PUSH_VERBS + ('pick up', 'open', 'close')}")
+        f"{_PLACE_VERBS + _PUSH_VERBS + _OTHER_VERBS}")

@@ -113,6 +113,13 @@ class PlannerState:
     completed: bool = False
 
 
+def executed_actions(history) -> list:
+    """The sub-goals of the steps executed on the robot (StepRecords), oldest
+    first: what the VLM protocol's `history` is. A step that failed and was
+    moved on from (no recovery) was executed too."""
+    return [record.action for record in history]
+
+
 # ----- pure search functions ----------------------------------------------
 
 
@@ -499,8 +506,8 @@ class NovaPlanPlanner(LeafSystem):
             return False
         # NovaPlan: is the task done?
         start = time.perf_counter()
-        completion = self._vlm.task_complete(self._goal, observation,
-                                             state.history)
+        completion = self._vlm.task_complete(
+            self._goal, observation, executed_actions(state.history))
         _add_time(state.timings, "vlm", start)
         if completion.complete:
             state.phase = Phase.DONE
@@ -526,7 +533,7 @@ class NovaPlanPlanner(LeafSystem):
             start = time.perf_counter()
             proposals = self._vlm.action_proposal(
                 self._goal, observation, num_proposals=config.num_candidates,
-                history=state.history)
+                history=executed_actions(state.history))
             _add_time(state.timings, "vlm", start)
             if proposals.task_complete:
                 state.phase = Phase.DONE

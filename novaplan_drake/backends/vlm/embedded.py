@@ -40,6 +40,16 @@ the same discrepancy: a small misalignment at the right height ->
 non-prehensile poke (one fingertip, contact pixel on the object's side
 opposite the correction); dropped, slipped or far off -> grasp recovery;
 no change -> retry; wrong object or what it cannot see -> replan.
+
+NovaFlow's objects (mugs, racks, cups, saucers, boxes, cans, the plant)
+have no box model in the reasoner's catalogue: the ones an instruction or
+action names are perceived whole (scene_graph `named`), and a step that
+moves one is verified from the images, as a person compares two pictures:
+the object's mask in the post-execution image against its mask in the
+target image (centroid distance in metres at the object's measured depth,
+and the overlap), `generic_success_tolerance_m` for success. Recovery for
+them is a new grasp (no poke: a hung or poured object has no face to
+push).
 """
 
 import dataclasses as dc
@@ -85,8 +95,11 @@ from novaplan_drake.backends.vlm.rollout_analysis import (
 from novaplan_drake.backends.vlm.scene_graph import (
     CameraModel,
     PerceptionConfig,
+    OBJECT_KIND,
     PerceptionError,
     SceneGraph,
+    compare_masks,
+    named_object_colours,
     perceive,
 )
 from novaplan_drake.backends.vlm.task_state import (
@@ -95,6 +108,7 @@ from novaplan_drake.backends.vlm.task_state import (
     action_sentence,
     display_name,
     make_action,
+    relation_shown,
     task_state,
 )
 from novaplan_drake.types import (
@@ -108,6 +122,7 @@ from novaplan_drake.types import (
 )
 
 BACKEND_NAME = "embedded"
+_RELATION_WORDS = {"hang": "hangs on", "pick_place": "rests on"}
 MODEL_NAME = "novaplan_drake-embedded-geometric-reasoner"
 
 
@@ -141,6 +156,13 @@ class EmbeddedVlmConfig:
         default_factory=lambda: list(DEFAULT_DRAWERS))
     # Rollout ranking: every criterion at or above this for success.
     rollout_success_min: float = 0.5
+    # Verification of NovaFlow's objects (judged from the images): success
+    # when the object's mask centroid is within this of the target image's
+    # (m, at the object's depth) ...
+    generic_success_tolerance_m: float = 0.03
+    # ... and the two masks overlap at least this much (intersection over
+    # union).
+    generic_min_overlap: float = 0.35
 
     def validate(self) -> None:
         checks = [
@@ -155,6 +177,12 @@ class EmbeddedVlmConfig:
             (0 < self.success_tolerance_m < self.misalignment_max_m,
              "need 0 < success_tolerance_m < misalignment_max_m"),
             (self.poke_max_m > 0, "poke_max_m must be > 0"),
+            (self.generic_success_tolerance_m > 0,
+             f"generic_success_tolerance_m must be > 0, got "
+             f"{self.generic_success_tolerance_m}"),
+            (0.0 <= self.generic_min_overlap <= 1.0,
+             f"generic_min_overlap must be in [0, 1], got "
+             f"{self.generic_min_overlap}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -165,7 +193,9 @@ _CHINESE_COLOURS = {"red": "红色", "orange": "橙色", "yellow": "黄色",
                     "green": "绿色", "blue": "蓝色", "purple": "紫色"}
 _CHINESE_NOUNS = {"block": "方块", "bin": "收纳盒", "drawer": "抽屉",
                   "table": "桌子", "peg": "插销", "board": "底板",
-                  "object": "物体"}
+                  "object": "物体", "mug": "马克杯", "rack": "杯架",
+                  "cup": "杯子", "saucer": "碟子", "box": "盒子",
+                  "can": "洒水壶", "plant": "盆栽"}
 
 
 def _chinese_name(name: str) -> str:
@@ -190,6 +220,9 @@ class EmbeddedVlm:
         self._judge = judge or RolloutJudgeConfig(
             success_min=self._config.rollout_success_min)
         self._camera: CameraModel | None = None
+        # NovaFlow's objects named by the goal and the actions seen (name ->
+        # colours), perceived whole in every image.
+        self._named: dict = {}
         self._calls = dict.fromkeys(CONTRACT_NAMES, 0)
         self._last_replies = {}
 
@@ -224,10 +257,15 @@ class EmbeddedVlm:
         if isinstance(image, Observation):
             self._camera = CameraModel.from_observation(image)
             return perceive(image.rgb, self._camera, image.depth,
-                            prior=prior, config=self._perception)
+                            prior=prior, config=self._perception,
+                            named=self._named)
         rgb = as_rgb(image)
         return perceive(rgb, camera or self._camera, None, prior=prior,
-                        config=self._perception)
+                        config=self._perception, named=self._named)
+
+    def _note_names(self, *names) -> None:
+        """Adds NovaFlow's objects among `names` to those perceived."""
+        self._named.update(named_object_colours(n for n in names if n))
 
     def _scene(self, contract, image, *, camera=None, prior=None,
                name="image") -> SceneGraph:
@@ -252,9 +290,11 @@ class EmbeddedVlm:
 
     def _task(self, contract, goal: str):
         try:
-            return parse_instruction(goal)
+            task = parse_instruction(goal)
         except InstructionParseError as error:
             raise VlmCallError(contract, str(error), attempts=1) from None
+        self._note_names(*task.objects)
+        return task
 
     # ----------------------------------------------------------------------
     # Replies.
@@ -398,6 +438,7 @@ class EmbeddedVlm:
                                video_backend: str = "") -> str:
         self._begin(VIDEO_PROMPT_EXTENSION)
         language = contracts.prompt_language(video_backend)
+        self._note_names(action.track_object, action.target)
         scene = self._scene(VIDEO_PROMPT_EXTENSION, observation,
                             name="observation")
         if language == "Chinese":
@@ -419,6 +460,7 @@ class EmbeddedVlm:
         if not ids or len(set(ids)) != len(ids):
             raise ValueError(f"rollout_ranking: need at least one candidate "
                              f"and distinct candidate ids, got {ids}")
+        self._note_names(action.track_object, action.target)
         scene = self._scene(ROLLOUT_RANKING, observation,
                             name="observation")
         entries = []
@@ -472,6 +514,7 @@ class EmbeddedVlm:
                                 target: ImageLike) -> Verdict:
         rng, errs = self._begin(TRANSITION_VERIFICATION)
         contract = TRANSITION_VERIFICATION
+        self._note_names(action.track_object, action.target)
         camera = self._camera_of(current, start, target)
         s0 = self._scene(contract, start, camera=camera, name="start image")
         s1 = self._scene(contract, current, camera=camera,
@@ -492,6 +535,9 @@ class EmbeddedVlm:
         track = action.track_object
         name = display_name(track)
         before, after, aim = s0.get(track), s1.get(track), s2.get(track)
+        if any(o is not None and o.kind == OBJECT_KIND
+               for o in (before, after, aim)):
+            return self._verify_by_image(action, s0, s1, s2)
         if after is None:
             return (False, FailureMode.SLIPPAGE,
                     f"the {name} is not in view after the step (dropped or "
@@ -584,6 +630,62 @@ class EmbeddedVlm:
         return (False, FailureMode.OTHER,
                 f"the {name} was put elsewhere: {where}")
 
+    def _verify_by_image(self, action, s0, s1, s2):
+        """(success, FailureMode, reason) for one of NovaFlow's objects:
+        its mask after the step against its mask in the target image (see
+        the module docstring)."""
+        c = self._config
+        track = action.track_object
+        name = display_name(track)
+        before, after, aim = s0.get(track), s1.get(track), s2.get(track)
+        if after is None:
+            return (False, FailureMode.SLIPPAGE,
+                    f"the {name} is not in view after the step (dropped or "
+                    f"hidden)")
+        if aim is None:
+            return (False, FailureMode.OTHER,
+                    f"the target image does not show the {name}")
+        if before is not None and after.from_depth and before.from_depth:
+            moved = float(np.linalg.norm(after.position_W
+                                         - before.position_W))
+            if moved < c.no_change_m:
+                return (False, FailureMode.NO_CHANGE,
+                        f"the {name} did not move ({1000 * moved:.0f} mm "
+                        f"from the start image)")
+        error_m, overlap, rise_px = compare_masks(s1, s2, track)
+        resting = (f"resting {after.relation} "
+                   f"{display_name(after.support)}" if after.relation
+                   else "resting on nothing in view (hung or held)")
+        where = (f"its image is {1000 * error_m:.0f} mm from where the "
+                 f"target image shows it, overlapping it {overlap:.2f} "
+                 f"(intersection over union), {resting}")
+        shown = relation_shown(action, after, s1)
+        if shown is not None:
+            # The sub-goal is a relation the image shows (hanging on the
+            # rack, resting on the saucer): that is the verdict. A hung mug
+            # swings about the arm as the video's need not, so the pixels
+            # would differ where the sub-goal does not.
+            if shown:
+                return (True, FailureMode.NONE,
+                        f"the {name} {_RELATION_WORDS.get(action.verb, 'is on')}"
+                        f" the {display_name(action.target)}: {where}")
+        elif error_m <= c.generic_success_tolerance_m and \
+                overlap >= c.generic_min_overlap:
+            return True, FailureMode.NONE, f"the {name} is in place: {where}"
+        # Lower in the image than imagined, and on the table: it fell or
+        # was never lifted where the target shows it off the table.
+        if after.support == "table" and rise_px < 0 and aim.support != \
+                "table" and error_m > c.generic_success_tolerance_m:
+            return (False, FailureMode.SLIPPAGE,
+                    f"the {name} rests on the table below where the "
+                    f"target image shows it: {where}")
+        if error_m <= c.misalignment_max_m:
+            return (False, FailureMode.MISALIGNMENT,
+                    f"the {name} is near its goal but off: {where}")
+        return (False, FailureMode.OTHER,
+                f"the {name} is elsewhere than the target image shows: "
+                f"{where}")
+
     # ----------------------------------------------------------------------
     # recovery_policy
 
@@ -594,6 +696,7 @@ class EmbeddedVlm:
                         history: Sequence[Action] = ()) -> RecoveryChoice:
         rng, errs = self._begin(RECOVERY_POLICY)
         contract = RECOVERY_POLICY
+        self._note_names(action.track_object, action.target)
         current_rgb = as_rgb(current, "current")
         height, width = current_rgb.shape[:2]
         camera = self._camera_of(current, target)
@@ -679,6 +782,13 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
+        if obj.kind == OBJECT_KIND:
+            return {"mode": RecoveryMode.GRASP,
+                    "action": self._fresh_grasp_text(action, previous),
+                    "summary": verdict.reason or "the step failed",
+                    "why": f"the {name} is not where the target image shows "
+                           f"it; it has no box model to aim a poke at, so "
+                           f"it is grasped again"}
         centred = _centred_on_block(action, now)
         if centred is not None:
             aim_xy, aim_bottom = centred

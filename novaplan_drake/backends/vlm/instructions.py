@@ -47,7 +47,10 @@ One drawer (-> SingleActionTask, NovaFlow's drawer opening):
 
 One sub-goal (-> SingleActionTask): any sentence of
 novaplan_drake.language.parse_action_text ("put the red block on the blue
-block"), resolved against the catalogue names.
+block", NovaFlow's "hang the red mug on the blue rack", "put the green cup
+on the yellow saucer", "insert the yellow block into the purple box",
+"water the plant with the blue watering can"), resolved against the
+catalogue names.
 """
 
 import dataclasses as dc
@@ -423,12 +426,23 @@ def _parse_assembly(text: str, instruction: str):
 
 def catalogue_names() -> list:
     """The names a single sub-goal may use: blocks and bins by colour, the
-    cabinet's drawers and the table."""
-    from novaplan_drake.backends.vlm.scene_graph import BIN_COLOURS
+    cabinet's drawers, NovaFlow's objects (mug_<colour>, rack_<colour>,
+    cup_, saucer_, box_, can_<colour> and the plant) and the table."""
+    from novaplan_drake.backends.vlm.scene_graph import (
+        BIN_COLOURS,
+        OBJECT_NOUNS,
+        UNCOLOURED_APPEARANCE,
+    )
     from novaplan_drake.backends.vlm.task_state import DEFAULT_DRAWERS
+    # "box" reads as "bin": a box only in the colours no bin has, so that
+    # "the red box" stays the red bin (the twin maps a container name to
+    # the scene's one container of that colour).
+    objects = [f"{noun}_{c}" for noun in OBJECT_NOUNS
+               if noun not in UNCOLOURED_APPEARANCE for c in COLOURS
+               if not (noun == "box" and c in BIN_COLOURS)]
     return ([f"block_{c}" for c in COLOURS]
             + [f"bin_{c}" for c in BIN_COLOURS] + list(DEFAULT_DRAWERS)
-            + ["table"])
+            + objects + list(UNCOLOURED_APPEARANCE) + ["table"])
 
 
 def parse_instruction(instruction: str, object_names=None) -> Task:

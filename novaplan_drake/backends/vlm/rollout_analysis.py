@@ -45,6 +45,7 @@ import numpy as np
 
 from novaplan_drake.backends.vlm.scene_graph import (
     BIN_FLOOR,
+    OBJECT_KIND,
     SceneGraph,
     box_corners_W,
     colour_masks,
@@ -92,6 +93,11 @@ def expected_goal(action: Action, scene: SceneGraph):
     target = scene.get(action.target) if action.target else None
     if obj is None or target is None or not np.all(
             np.isfinite(target.position_W)):
+        return None
+    if OBJECT_KIND in (obj.kind, target.kind):
+        # NovaFlow's objects have no box model: where one hangs, pours or
+        # rests is read from images (EmbeddedVlm._verify_by_image), not
+        # predicted as a pose.
         return None
     relation = action.relation or "on"
     if target.kind == "bin" and relation in ("on", "in", "inside"):

@@ -88,6 +88,30 @@ SKIN_MIN_VALUE = 45
 SUPPORT_TABLE = "table"
 SUPPORT_UNKNOWN = "unknown"
 
+# NovaFlow's objects (models/author_models.py: mugs, racks, cups, saucers,
+# shape-sorter boxes, watering cans, the potted plant). The reasoner is told
+# their nouns, and the plant's look (its name carries no colour); it has no
+# box model of them, so an instruction's named object is perceived whole:
+# its colour pixels, and with depth its lifted points (`perceive`'s
+# `named`).
+OBJECT_NOUNS = ("mug", "rack", "cup", "saucer", "box", "can", "plant")
+UNCOLOURED_APPEARANCE = {"plant": ("green", "orange")}
+OBJECT_KIND = "object"
+
+
+def named_object_colours(names) -> dict:
+    """name -> palette colours, for the names of NovaFlow's objects among
+    `names` (blocks, bins and unknown names are left out)."""
+    found = {}
+    for name in names:
+        if name in UNCOLOURED_APPEARANCE:
+            found[name] = tuple(UNCOLOURED_APPEARANCE[name])
+            continue
+        noun, _, colour = name.partition("_")
+        if noun in OBJECT_NOUNS and colour in PALETTE:
+            found[name] = (colour,)
+    return found
+
 
 class PerceptionError(ValueError):
     """An image the scene-graph perception cannot read."""
@@ -635,7 +659,8 @@ class _Candidate:
 
 def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
              prior: SceneGraph | None = None,
-             config: PerceptionConfig | None = None) -> SceneGraph:
+             config: PerceptionConfig | None = None,
+             named: dict | None = None) -> SceneGraph:
     """The scene graph of one image (see the module docstring).
 
     `camera` must be the camera that took `rgb` (scaled to its size);
@@ -643,6 +668,9 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
     NaN. `depth` (H x W metres, NaN holes) is optional. `prior` is a scene
     graph of the same scene from a frame with depth (e.g. the conditioning
     frame of a video): objects that did not move keep its heights.
+    `named` maps the names of NovaFlow's objects an instruction mentions to
+    their colours (`named_object_colours`): those colours are theirs, not
+    blocks' or bins', and each is perceived whole (`_named_object`).
     """
     config = config or PerceptionConfig()
     if not (isinstance(rgb, np.ndarray) and rgb.ndim == 3
@@ -657,7 +685,10 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
         raise PerceptionError(f"perceive: depth is {depth.shape} but rgb is "
                               f"{(height, width)}")
     hsv = _hsv(rgb)
-    colours = tuple(dict.fromkeys(config.block_colours + config.bin_colours))
+    named = dict(named or {})
+    claimed = {c for colours_of in named.values() for c in colours_of}
+    colours = tuple(dict.fromkeys(config.block_colours + config.bin_colours
+                                  + tuple(sorted(claimed))))
     masks = colour_masks(rgb, colours, hsv=hsv)
     hand = skin_mask(rgb, hsv=hsv)
     # The skin mask must not eat palette pixels (orange is near skin hue).
@@ -669,6 +700,8 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
 
     candidates = []
     for colour in colours:
+        if colour in claimed:
+            continue
         regions = components(masks[colour], min_area)
         by_kind = {}
         for region in regions:
@@ -695,8 +728,13 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
                 np.concatenate(merged_points) if merged_points else None))
 
     name_masks = {f"{c.kind}_{c.colour}": c.mask for c in candidates}
-    context = _OcclusionContext(name_masks, hand, camera)
     objects = {}
+    for name, colours_of in named.items():
+        found = _named_object(name, colours_of, masks, camera, depth,
+                              use_depth, min_area)
+        if found is not None:
+            objects[name], name_masks[name] = found
+    context = _OcclusionContext(name_masks, hand, camera)
     # Bins first: they are supports.
     for candidate in [c for c in candidates if c.kind == "bin"]:
         found = _fit_bin(candidate, context, use_depth, config)
@@ -726,6 +764,7 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
     if camera is not None:
         objects = _refine_by_depth_order(objects, context)
     objects = _with_relations(objects, config)
+    objects = _with_named_relations(objects, config)
     return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
                       image_size=(width, height), masks=object_masks,
                       hand_mask=hand, has_depth=use_depth)
@@ -1142,7 +1181,7 @@ def _refine_by_depth_order(objects: dict, context) -> dict:
               if n in context.masks and np.all(np.isfinite(o.position_W))}
     result = dict(objects)
     for name, obj in placed.items():
-        if name in context.still:
+        if name in context.still or obj.kind == OBJECT_KIND:
             continue
         occluders = context.in_front_of(name, obj.kind, obj.position_W,
                                         placed)
@@ -1164,7 +1203,8 @@ def _with_relations(objects: dict, config) -> dict:
     """Support and relation of every object from the fitted boxes."""
     result = {}
     for name, obj in objects.items():
-        if obj.kind == "bin" or not np.all(np.isfinite(obj.position_W)):
+        if obj.kind in ("bin", OBJECT_KIND) or not np.all(
+                np.isfinite(obj.position_W)):
             result[name] = obj
             continue
         support, relation = SUPPORT_UNKNOWN, ""
@@ -1181,6 +1221,121 @@ def _with_relations(objects: dict, config) -> dict:
                 objects[support].kind == "bin" else "on"
         result[name] = dc.replace(obj, support=support, relation=relation)
     return result
+
+
+def _named_object(name, colours, masks, camera, depth, use_depth,
+                  min_area):
+    """(PerceivedObject, mask) of one of NovaFlow's objects, or None.
+
+    Its mask is, per colour, the largest region with the fragments an
+    occluder split off it (as for blocks). With depth its pose is that of
+    its lifted points: the centre of their minimum-area footprint, their
+    2nd to 98th height percentiles, the footprint's yaw; only the side the
+    camera sees is measured, so the size is what is visible. Without depth
+    (a video frame) only the mask and its centroid are known.
+    """
+    mask = np.zeros(next(iter(masks.values())).shape, bool)
+    for colour in colours:
+        regions = components(masks[colour], min_area)
+        if not regions:
+            continue
+        merged = regions[0].copy()
+        reach = 0.5 * math.sqrt(regions[0].sum()) + 2.0
+        for other in regions[1:]:
+            if mask_distance(other, merged) <= reach:
+                merged |= other
+        mask |= merged
+    if not mask.any():
+        return None
+    position = np.full(3, np.nan)
+    size = np.full(3, np.nan)
+    yaw = math.nan
+    from_depth = False
+    if use_depth:
+        points, _ = _object_points(mask, depth, camera)
+        if len(points) >= 6:
+            xy, (length, width), yaw = _footprint(points[:, :2])
+            low, high = np.percentile(points[:, 2], [2, 98])
+            position = np.array([xy[0], xy[1], 0.5 * (low + high)])
+            size = np.array([length, width, max(high - low, 0.005)])
+            from_depth = True
+    return PerceivedObject(
+        name, OBJECT_KIND, colours[0], position, yaw, size,
+        truncated=_touches_border(mask),
+        pixel_centroid=tuple(centroid(mask)), mask_area=int(mask.sum()),
+        from_depth=from_depth), mask
+
+
+def _footprint_contains(obj, xy, margin: float = 0.0) -> bool:
+    c, s = math.cos(obj.yaw), math.sin(obj.yaw)
+    d = np.asarray(xy) - obj.xy
+    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    return (abs(x) <= obj.size[0] / 2 + margin
+            and abs(y) <= obj.size[1] / 2 + margin)
+
+
+def _with_named_relations(objects: dict, config) -> dict:
+    """Support of NovaFlow's objects measured with depth: the table when
+    its bottom is within `support_snap` of it, else an object whose top is
+    (and whose footprint holds its centre); otherwise unknown (held, hung
+    or in the air)."""
+    result = dict(objects)
+    for name, obj in objects.items():
+        if obj.kind != OBJECT_KIND or not np.all(
+                np.isfinite(obj.position_W)):
+            continue
+        bottom = obj.bottom_z
+        candidates = []
+        if abs(bottom - TABLE_Z) <= config.support_snap:
+            candidates.append((abs(bottom - TABLE_Z), SUPPORT_TABLE))
+        for other_name, other in objects.items():
+            if other_name == name or not np.all(np.isfinite(
+                    other.position_W)) or not np.all(np.isfinite(other.size)):
+                continue
+            gap = abs(bottom - other.top_z)
+            if gap <= config.support_snap and _footprint_contains(
+                    other, obj.xy):
+                # An object on another sits on its top, not the table: the
+                # tie goes to the object.
+                candidates.append((gap - 1e-3, other_name))
+        if candidates:
+            support = min(candidates)[1]
+            relation = "in" if support in objects and objects[
+                support].kind == "bin" else "on"
+            result[name] = dc.replace(obj, support=support,
+                                      relation=relation)
+    return result
+
+
+def compare_masks(after: SceneGraph, aim: SceneGraph, name: str) -> tuple:
+    """(distance m, overlap, rise px) of object `name`'s mask in `after` (an
+    image with depth and a camera) against its mask in `aim` (e.g. a video
+    frame of the same camera, any size): the distance between the mask
+    centroids in metres at the object's depth in `after`, their
+    intersection over union, and how many pixels higher (up the image) the
+    `after` centroid is. `aim`'s mask is resized to `after`'s image."""
+    mask = after.masks.get(name)
+    other = aim.masks.get(name)
+    obj = after.get(name)
+    if mask is None or other is None or obj is None:
+        raise ValueError(f"compare_masks: {name!r} is not seen in both "
+                         f"images")
+    height, width = mask.shape
+    if other.shape != mask.shape:
+        other = cv2.resize(other.astype(np.uint8), (width, height),
+                           interpolation=cv2.INTER_NEAREST).astype(bool)
+    a, b = centroid(mask), centroid(other)
+    if a is None or b is None:
+        raise ValueError(f"compare_masks: the mask of {name!r} is empty")
+    pixels = float(np.linalg.norm(a - b))
+    if after.camera is not None and np.all(np.isfinite(obj.position_W)):
+        metres = pixels * after.camera.scaled_to(width, height) \
+            .metres_per_pixel(obj.position_W)
+    else:
+        metres = math.inf
+    union = int(np.count_nonzero(mask | other))
+    overlap = float(np.count_nonzero(mask & other)) / union if union else 0.0
+    return metres, overlap, float(b[1] - a[1])
 
 
 def perceive_image(image, camera: CameraModel | None = None, *,

@@ -22,6 +22,11 @@ that are valid *now*, best first:
   insert step was executed (the history), since the catalogue has no
   assembly parts to perceive yet.
 - one sub-goal: done when the scene shows its relation, else the step.
+  NovaFlow's objects: a mug hangs when it is off the table beside the rack
+  (within the rack's measured footprint and the mug's size); a pour is done
+  once a pour of that can over that target was executed (no image shows
+  the water) and the can is in view again; an object put into a box is done
+  once the put was executed and it is no longer in view (it went in).
 
 Each step is an `Action` with the structured fields the twin video model
 reads (verb, object, target, relation) and a sentence for a video model.
@@ -40,6 +45,7 @@ from novaplan_drake.backends.vlm.instructions import (
     StackTask,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
+    OBJECT_KIND,
     SUPPORT_TABLE,
     SUPPORT_UNKNOWN,
     SceneGraph,
@@ -101,6 +107,24 @@ _TEMPLATES = {
         "Take the {o} handle and open it.",
         "Open the {o} by its handle.",
         "Draw the {o} open."),
+    ("hang", "on"): (
+        "Hang the {o} on the {t}.",
+        "Pick up the {o} and hang it on the {t}.",
+        "Hang the {o} by its handle on the arm of the {t}.",
+        "Lift the {o} and hook its handle over the {t}.",
+        "Grasp the {o} and hang it from the {t}.",
+        "Put the {o} on the {t}, hanging by its handle.",
+        "Take the {o} and slide its handle onto the {t}.",
+        "Hook the {o} onto the {t}."),
+    ("pour", "over"): (
+        "Pick up the {o} and pour water over the {t}.",
+        "Water the {t} with the {o}.",
+        "Lift the {o}, tilt it over the {t} and pour.",
+        "Grasp the {o} and tip its spout over the {t}.",
+        "Pour water onto the {t} with the {o}.",
+        "Take the {o} and water the {t}, then set it down.",
+        "Hold the {o} over the {t} and tilt it to pour.",
+        "Use the {o} to pour water over the {t}."),
     ("insert", "in"): (
         "Insert the {o} into the {t}.",
         "Pick up the {o} and insert it into the {t}.",
@@ -531,13 +555,54 @@ def _assembly_state(task: AssemblyTask, scene: SceneGraph, history):
         coupling_reason="later parts sit over or beside earlier ones")
 
 
+def _executed(history, action) -> bool:
+    return any(a.verb == action.verb and a.track_object == action.track_object
+               and a.target == action.target for a in history)
+
+
+def _hangs_on(obj, rack) -> bool:
+    """A mug is off the table and beside (under or on) the rack's arm."""
+    if rack is None or not np.all(np.isfinite(obj.position_W)) or not \
+            np.all(np.isfinite(rack.position_W)):
+        return False
+    reach = float(np.nanmax(rack.size[:2]) / 2 + np.nanmax(obj.size[:2]))
+    return (obj.support != SUPPORT_TABLE and obj.bottom_z > 0.01
+            and float(np.linalg.norm(obj.xy - rack.xy)) <= reach)
+
+
+def relation_shown(action, obj, scene: SceneGraph) -> bool | None:
+    """Whether `scene` shows the relation an action on one of NovaFlow's
+    objects asks for (`obj` is its perceived track object): hanging on the
+    rack, or resting on or in a target; None when the image cannot show it
+    (a pour)."""
+    target = scene.get(action.target) if action.target else None
+    if action.verb == "hang":
+        return _hangs_on(obj, target)
+    if action.verb == "pick_place" and action.relation in ("on", "in"):
+        return obj.support == action.target
+    return None
+
+
+def _single_done(action, obj, scene: SceneGraph, history) -> bool:
+    target = scene.get(action.target) if action.target else None
+    if action.verb == "hang":
+        return obj is not None and _hangs_on(obj, target)
+    if action.verb == "pour":
+        return obj is not None and _executed(history, action)
+    if obj is None:
+        # Put into a closed box: it went in where no camera sees it.
+        return (action.relation == "in" and target is not None
+                and target.kind == OBJECT_KIND and _executed(history, action))
+    if not action.target:
+        return False
+    relation = action.relation or "on"
+    return obj.support == action.target and obj.relation == relation
+
+
 def _single_state(task: SingleActionTask, scene: SceneGraph, history):
     action = task.action
     obj = scene.get(action.track_object)
-    done = False
-    if obj is not None and action.target:
-        relation = action.relation or "on"
-        done = obj.support == action.target and obj.relation == relation
+    done = _single_done(action, obj, scene, history)
     description = action.text
     steps = ()
     if not done and obj is not None:

@@ -1,0 +1,225 @@
+"""The embedded VLM on NovaFlow's tasks: instructions, whole-object
+perception of mugs, racks, cups, saucers, cans and the plant, completion,
+and verification from the images.
+
+Scenes are the PickPlace station with the task models placed by
+default_free_body_pose (origins at the centre of their bottom faces),
+rendered by the station's camera; the ground truth is the poses written
+here. Target images are bare RGB arrays of another rendering, as a video
+frame is.
+"""
+
+import numpy as np
+import pytest
+
+from novaplan_drake.backends.vlm import EmbeddedVlm, validate_reply
+from novaplan_drake.backends.vlm.instructions import (
+    SingleActionTask,
+    parse_instruction,
+)
+from novaplan_drake.backends.vlm.scene_graph import (
+    OBJECT_KIND,
+    compare_masks,
+    named_object_colours,
+)
+from novaplan_drake.imagine import station_observation
+from novaplan_drake.scenario import load_scenario
+from novaplan_drake.tasks import get_task
+from novaplan_drake.types import Action, FailureMode, RecoveryMode, Verdict
+
+HANG = "Hang the red mug on the blue rack."
+CUP = "Put the green cup on the yellow saucer."
+WATER = "Water the plant with the blue watering can."
+RACK_XY = (0.62, 0.12)
+SAUCER_XY = (0.60, 0.0)
+
+
+def _model(name, xyz, yaw_deg=0.0):
+    pose = (f"{{translation: {[float(v) for v in xyz]}, rotation: !Rpy "
+            f"{{deg: [0, 0, {yaw_deg}]}}}}")
+    return (f"- add_model: {{name: {name}, file: package://novaplan_models/"
+            f"scene/{name}.sdf, default_free_body_pose: {{{name}: {pose}}}}}"
+            f"\n")
+
+
+def render(objects):
+    """The front camera's Observation of the PickPlace station holding
+    exactly these objects: (name, xyz[, yaw_deg])."""
+    text = ("directives:\n- add_directives: {file: package://"
+            "novaplan_models/station.dmd.yaml}\n"
+            + "".join(_model(*o) for o in objects))
+    scenario = load_scenario(filename="scenarios.yaml",
+                             scenario_name="PickPlace", scenario_text=text)
+    return station_observation(scenario)[2]
+
+
+def hang_scene(mug_xyz, mug_yaw=0.0):
+    return render([("rack_blue", (*RACK_XY, 0.0), 90.0),
+                   ("mug_red", mug_xyz, mug_yaw)])
+
+
+# Where a hung mug is, roughly: under the rack's arm (11 cm long at 20 cm
+# height, along the rack's -x, here the world -y), its handle over it.
+HUNG = (RACK_XY[0], RACK_XY[1] - 0.07, 0.115)
+ON_TABLE = (0.45, -0.15, 0.0)
+
+
+@pytest.mark.parametrize("task_name", ["hang_mug", "insertion", "cup_saucer",
+                                       "open_drawer", "water_plant"])
+def test_each_instruction_reads_as_the_oracle_step(task_name):
+    task = get_task(task_name)
+    parsed = parse_instruction(task.instruction)
+    assert isinstance(parsed, SingleActionTask)
+    oracle = task.oracle_plan(seed=0)[0]
+    for field in ("verb", "track_object", "target", "relation"):
+        assert getattr(parsed.action, field) == getattr(oracle, field), field
+
+
+def test_other_wordings_of_the_pour_and_the_hang():
+    pour = parse_instruction("Pick up the blue watering can and pour water "
+                             "over the plant.").action
+    assert (pour.verb, pour.track_object, pour.target) == ("pour", "can_blue",
+                                                           "plant")
+    hang = parse_instruction("hang the red mug onto the blue rack").action
+    assert (hang.verb, hang.target) == ("hang", "rack_blue")
+
+
+def test_named_colours_leave_blocks_and_bins_alone():
+    assert named_object_colours(["mug_red", "block_red", "bin_blue",
+                                 "plant", "peg_yellow"]) == {
+        "mug_red": ("red",), "plant": ("green", "orange")}
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {"table": hang_scene(ON_TABLE), "hung": hang_scene(HUNG),
+            "hung_1cm": hang_scene((HUNG[0] + 0.01, HUNG[1], HUNG[2])),
+            "beside": hang_scene((HUNG[0] - 0.12, HUNG[1] - 0.05, 0.0))}
+
+
+class TestPerception:
+    def test_a_named_object_is_perceived_whole_where_it_stands(self, scenes):
+        vlm = EmbeddedVlm()
+        vlm.task_structure(HANG, scenes["table"])
+        scene = vlm.perceive(scenes["table"])
+        assert set(scene.names()) == {"mug_red", "rack_blue"}
+        mug = scene.get("mug_red")
+        assert mug.kind == OBJECT_KIND and mug.from_depth
+        # Only the camera's side of the mug is measured: its centre is off
+        # by up to about its radius (35 mm) toward the camera.
+        assert np.linalg.norm(mug.xy - ON_TABLE[:2]) < 0.04
+        assert mug.support == "table" and mug.relation == "on"
+        assert np.linalg.norm(scene.get("rack_blue").xy - RACK_XY) < 0.04
+
+    def test_without_the_instruction_a_red_mug_is_a_block(self, scenes):
+        # Nothing named: the block catalogue reads the image as before.
+        scene = EmbeddedVlm().perceive(scenes["table"])
+        assert "mug_red" not in scene and "block_red" in scene
+
+    def test_a_cup_on_the_saucer_rests_on_it(self):
+        vlm = EmbeddedVlm()
+        on = render([("saucer_yellow", (*SAUCER_XY, 0.0)),
+                     ("cup_green", (*SAUCER_XY, 0.01))])
+        beside = render([("saucer_yellow", (*SAUCER_XY, 0.0)),
+                         ("cup_green", (0.45, -0.15, 0.0))])
+        assert not vlm.task_complete(CUP, beside).complete
+        scene = vlm.perceive(on)
+        assert scene.get("cup_green").support == "saucer_yellow"
+        assert vlm.task_complete(CUP, on).complete
+
+
+class TestCompletion:
+    def test_a_mug_hangs_only_off_the_table_at_the_rack(self, scenes):
+        vlm = EmbeddedVlm()
+        assert vlm.task_complete(HANG, scenes["hung"]).complete
+        assert not vlm.task_complete(HANG, scenes["table"]).complete
+        proposals = vlm.action_proposal(HANG, scenes["table"],
+                                        num_proposals=2)
+        first = proposals.proposals[0]
+        assert (first.verb, first.track_object, first.target) == (
+            "hang", "mug_red", "rack_blue")
+
+    def test_a_pour_is_done_once_it_was_executed(self):
+        scene = render([("plant", (0.62, 0.08, 0.0)),
+                        ("can_blue", (0.42, -0.14, 0.0), 90.0)])
+        vlm = EmbeddedVlm()
+        assert not vlm.task_complete(WATER, scene).complete
+        step = vlm.action_proposal(WATER, scene, num_proposals=1) \
+            .proposals[0]
+        assert (step.verb, step.target, step.relation) == ("pour", "plant",
+                                                           "over")
+        assert vlm.task_complete(WATER, scene, history=[step]).complete
+
+
+def _verify(vlm, start, current, target):
+    return vlm.transition_verification(
+        parse_instruction(HANG).action, start, current, target.rgb)
+
+
+class TestVerificationByImage:
+    def test_compare_masks_measures_the_shift(self, scenes):
+        vlm = EmbeddedVlm()
+        vlm.task_structure(HANG, scenes["hung"])
+        hung = vlm.perceive(scenes["hung"])
+        moved = vlm.perceive(scenes["hung_1cm"].rgb, camera=hung.camera)
+        same = vlm.perceive(scenes["hung"].rgb, camera=hung.camera)
+        assert compare_masks(hung, same, "mug_red")[:2] == pytest.approx(
+            (0.0, 1.0))
+        metres, overlap, _ = compare_masks(hung, moved, "mug_red")
+        assert 0.004 < metres < 0.02 and overlap > 0.5
+
+    def test_hung_as_imagined_succeeds(self, scenes):
+        verdict = _verify(EmbeddedVlm(), scenes["table"], scenes["hung"],
+                          scenes["hung_1cm"])
+        assert verdict.success, verdict.reason
+        validate_reply("transition_verification", {
+            "success": True, "reason": verdict.reason,
+            "failure_mode": verdict.failure_mode.value})
+
+    def test_fallen_unmoved_and_elsewhere_fail(self, scenes):
+        vlm = EmbeddedVlm()
+        fallen = _verify(vlm, scenes["table"], scenes["beside"],
+                         scenes["hung"])
+        assert not fallen.success
+        assert fallen.failure_mode == FailureMode.SLIPPAGE, fallen.reason
+        unmoved = _verify(vlm, scenes["table"], scenes["table"],
+                          scenes["hung"])
+        assert unmoved.failure_mode == FailureMode.NO_CHANGE
+        # Hung is hung, wherever on the arm the video imagined it: the
+        # relation is the verdict, not the pixels.
+        assert _verify(vlm, scenes["table"], scenes["hung"],
+                       scenes["beside"]).success
+
+    def test_a_pour_is_judged_by_where_the_can_is_set_down(self):
+        def can_at(x, y):
+            return render([("plant", (0.62, 0.08, 0.0)),
+                           ("can_blue", (x, y, 0.0), 90.0)])
+        start, after = can_at(0.42, -0.14), can_at(0.45, -0.08)
+        vlm = EmbeddedVlm()
+        action = parse_instruction(WATER).action
+        near = vlm.transition_verification(action, start, after,
+                                           can_at(0.455, -0.08).rgb)
+        assert near.success, near.reason
+        # The video set it back where it stood, 6.7 cm from where it is.
+        far = vlm.transition_verification(action, start, after, start.rgb)
+        assert not far.success
+        assert far.failure_mode in (FailureMode.MISALIGNMENT,
+                                    FailureMode.OTHER), far.reason
+
+    def test_recovery_grasps_again(self, scenes):
+        vlm = EmbeddedVlm()
+        action = parse_instruction(HANG).action
+        verdict = Verdict(False, "it fell", FailureMode.SLIPPAGE)
+        choice = vlm.recovery_policy(HANG, action, scenes["beside"],
+                                     scenes["hung"].rgb, verdict)
+        assert choice.mode == RecoveryMode.GRASP
+        assert "mug" in choice.prompt.lower() and choice.contact_pixel is None
+
+
+def test_planner_history_is_actions():
+    from novaplan_drake.planner import StepRecord, executed_actions
+    action = Action(text="hang the red mug on the blue rack",
+                    track_object="mug_red", verb="hang", object="mug_red",
+                    target="rack_blue", relation="on")
+    records = [StepRecord(index=0, action=action, success=True)]
+    assert executed_actions(records) == [action]
