@@ -258,10 +258,49 @@ class AntipodalGraspProposerTest(unittest.TestCase):
         np.testing.assert_allclose(normals[central], np.tile(
             [0.0, 0.0, 1.0], (central.sum(), 1)), atol=1e-6)
 
+    def test_a_bar_handle_is_grasped_across_its_own_depth(self):
+        """A drawer front seen from the front and above, with a bar handle
+        (12 mm square, 10 cm long) 59 mm proud of it: the best grasp
+        comes from above across the bar alone, its far finger in the gap
+        (the far contact split at the gap), not across bar and front."""
+        def grid(u, v):
+            a, b = (g.ravel() for g in np.meshgrid(u, v))
+            return a, b
+        step = 0.002
+        # The drawer front (x = 0, facing +x), hidden behind the bar.
+        y, z = grid(np.arange(-0.08, 0.08, step), np.arange(0.0, 0.076, step))
+        seen = ~((np.abs(y) < 0.05) & (np.abs(z - 0.038) < 0.012))
+        front = np.column_stack([np.zeros(seen.sum()), y[seen], z[seen]])
+        # The bar's front face (x = 0.071) and top face (z = 0.044).
+        y, z = grid(np.arange(-0.05, 0.05, step), np.arange(0.032, 0.044,
+                                                           step))
+        bar_front = np.column_stack([np.full(y.size, 0.071), y, z])
+        y, x = grid(np.arange(-0.05, 0.05, step), np.arange(0.059, 0.071,
+                                                           step))
+        bar_top = np.column_stack([x, y, np.full(y.size, 0.044)])
+        cloud = np.concatenate([front, bar_front, bar_top])
+        # The cabinet behind the front, seen from above: the scene.
+        x, y = grid(np.arange(-0.2, -0.004, 0.004), np.arange(-0.1, 0.1,
+                                                              0.004))
+        cabinet = np.column_stack([x, y, np.full(x.size, 0.088)])
+        grasps = AntipodalGraspProposer().propose_grasps(cloud, cabinet)
+        self.assertTrue(grasps)
+        best = grasps[0]
+        approach = best.X_OG.rotation().matrix()[:, 2]
+        self.assertGreater(float(approach @ DOWN), 0.85)
+        self.assertTrue(best.metadata["split_at_gap"])
+        self.assertLess(best.opening, 0.02)
+        self.assertGreater(best.X_OG.translation()[0], 0.055)
+        # A plain block has no gap to split at.
+        block = AntipodalGraspProposer().propose_grasps(self.block)
+        self.assertFalse(any(g.metadata["split_at_gap"] for g in block))
+
     def test_bad_config_is_named(self):
         """A minimum width beyond the stroke is refused, naming it."""
         with self.assertRaisesRegex(ValueError, "min_width_m"):
             AntipodalGraspConfig(min_width_m=0.09)
+        with self.assertRaisesRegex(ValueError, "max_split_samples"):
+            AntipodalGraspConfig(max_split_samples=-1)
 
 
 if __name__ == "__main__":

@@ -223,3 +223,62 @@ def test_planner_history_is_actions():
                     target="rack_blue", relation="on")
     records = [StepRecord(index=0, action=action, success=True)]
     assert executed_actions(records) == [action]
+
+
+def drawer_observations(opening):
+    """The OpenDrawer station closed, and with the right drawer out by
+    `opening` (m)."""
+    from pydrake.systems.analysis import Simulator
+
+    from novaplan_drake.imagine import observation_from_station
+    from novaplan_drake.sensors import camera_intrinsics
+    from novaplan_drake.station import station_plant
+    task = get_task("open_drawer")
+    scenario = load_scenario(filename=task.scenario_file,
+                             scenario_name=task.scenario_name)
+    station, context, closed = station_observation(scenario)
+    plant = station_plant(station)
+    plant.GetJointByName("drawer_right_slide").set_translation(
+        plant.GetMyMutableContextFromRoot(context), opening)
+    # Long enough for the cameras' zero-order holds to take a new frame.
+    Simulator(station, context).AdvanceTo(context.get_time() + 0.25)
+    camera = next(iter(scenario.cameras))
+    opened = observation_from_station(station, context, camera,
+                                      camera_intrinsics(scenario.cameras[
+                                          camera].camera))
+    return task, closed, opened
+
+
+def test_a_drawer_is_verified_open_by_how_far_its_front_came_out():
+    task, closed, opened = drawer_observations(0.10)
+    vlm = EmbeddedVlm()
+    action = vlm.action_proposal(task.instruction, closed,
+                                 num_proposals=1).proposals[0]
+    # The target image is any frame (the video's hand may cover the front).
+    verdict = vlm.transition_verification(action, closed, opened,
+                                          closed.rgb)
+    assert verdict.success, verdict.reason
+    assert vlm.transition_verification(action, closed, closed, opened.rgb) \
+        .failure_mode == FailureMode.NO_CHANGE
+    _, _, ajar = drawer_observations(0.03)
+    assert not vlm.transition_verification(action, closed, ajar,
+                                           opened.rgb).success
+
+
+def test_the_drawer_to_open_is_seen_and_done_once_opened():
+    task = get_task("open_drawer")
+    scenario = load_scenario(filename=task.scenario_file,
+                             scenario_name=task.scenario_name)
+    observation = station_observation(scenario)[2]
+    vlm = EmbeddedVlm()
+    assert not vlm.task_complete(task.instruction, observation).complete
+    scene = vlm.perceive(observation)
+    drawer = scene.get("drawer_right")
+    assert drawer is not None and drawer.kind == OBJECT_KIND
+    # Its green front, not a green block.
+    assert "block_green" not in scene and "block_purple" not in scene
+    step = vlm.action_proposal(task.instruction, observation,
+                               num_proposals=1).proposals[0]
+    assert (step.verb, step.track_object) == ("open", "drawer_right")
+    assert vlm.task_complete(task.instruction, observation,
+                             history=[step]).complete

@@ -59,7 +59,9 @@ The algorithm:
 
 Each GraspCandidate's `opening` is the width between the pads at contact;
 its metadata holds "pregrasp_opening" (the opening to approach with: the
-width plus the margins, within the stroke), "single_view",
+width plus the margins, within the stroke), "single_view", "split_at_gap"
+(a single-view contact whose far contact ends where a gap wider than a
+finger opens, e.g. behind a bar handle: both readings are tried),
 "antipodal_angle_deg" (None for single-view contacts), "scene_clearance_m"
 and the score's terms ("score_terms").
 
@@ -149,6 +151,10 @@ class AntipodalGraspConfig:
     # between the fingers (see the module notes). At most this many such
     # points are tried (0 turns them off).
     max_single_view_samples: int = 150
+    # Paired points are also read as single-view contacts, keeping only
+    # the grasps split at a gap behind the near surface (a bar handle
+    # before its drawer front): at most this many (0 turns them off).
+    max_split_samples: int = 60
     # --- scoring (weights are normalised to sum to 1)
     weight_antipodal: float = 0.25
     weight_approach: float = 0.35
@@ -200,6 +206,10 @@ class AntipodalGraspConfig:
         if self.normal_neighbours < 3:
             raise ValueError(f"AntipodalGraspConfig.normal_neighbours must "
                              f"be >= 3, got {self.normal_neighbours}")
+        for name in ("max_single_view_samples", "max_split_samples"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"AntipodalGraspConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
 
     @property
     def friction_cone_half_angle(self) -> float:
@@ -286,6 +296,21 @@ def _in_candidate_frames(points: np.ndarray,
         1, 0, 2)
 
 
+def _first_run_end(y: np.ndarray, mask: np.ndarray, start: np.ndarray,
+                   gap: float) -> np.ndarray:
+    """Per row k: the largest y[k] of the masked values reached from
+    start[k] upward without a step wider than `gap` (inf where none)."""
+    ends = np.full(y.shape[0], np.inf)
+    for k in range(y.shape[0]):
+        values = np.sort(y[k][mask[k]])
+        values = values[values >= start[k]]
+        if values.size == 0:
+            continue
+        steps = np.flatnonzero(np.diff(values) > gap)
+        ends[k] = values[steps[0]] if steps.size else values[-1]
+    return ends
+
+
 def _rotation_distance(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """The angle between two grasp rotations, up to the half turn about z
     that maps a symmetric parallel gripper onto itself."""
@@ -365,21 +390,40 @@ class AntipodalGraspProposer:
         for first, second, worst_angle in pairs:
             closing = objects[second] - objects[first]
             contacts.append((0.5 * (objects[first] + objects[second]),
-                             closing / np.linalg.norm(closing), worst_angle))
+                             closing / np.linalg.norm(closing), worst_angle,
+                             False))
+        # Single-view contacts: the points with no partner; and the paired
+        # ones read as seen, split at a gap only: normals oriented away
+        # from the centroid pair a bar handle's front with the drawer front
+        # behind it (whose normal is turned away from the camera), and the
+        # bar is then grasped across its own depth (`_evaluate_pair`).
         for first in unpaired[:config.max_single_view_samples]:
-            contacts.append((objects[first], -normals[first], None))
+            contacts.append((objects[first], -normals[first], None, False))
+        paired_firsts = np.array(sorted({first for first, _, _ in pairs}),
+                                 dtype=int)
+        if paired_firsts.size > config.max_split_samples:
+            # An even draw over the object (the pairs are in index order),
+            # from its own generator so the rest stays as it was.
+            paired_firsts = np.sort(np.random.default_rng(
+                [config.seed, 1]).choice(paired_firsts,
+                                         config.max_split_samples,
+                                         replace=False))
+        for first in paired_firsts:
+            contacts.append((objects[first], -normals[first], None, True))
         candidates = []
         centroid = self._object_centre_F(objects, normals)
         radius = self._gripper_radius()
         approach_F = self.preferred_approach_F()
-        for centre, closing, worst_angle in contacts:
+        for centre, closing, worst_angle, split_only in contacts:
             local_objects = objects[object_tree.query_ball_point(centre,
                                                                  radius)]
             local_scene = (scene[scene_tree.query_ball_point(centre, radius)]
                            if scene_tree is not None else np.zeros((0, 3)))
-            candidates.extend(self._evaluate_pair(
+            found = self._evaluate_pair(
                 centre, closing, worst_angle, local_objects, local_scene,
-                centroid, approach_F))
+                centroid, approach_F)
+            candidates.extend(c for c in found
+                              if c["split_at_gap"] or not split_only)
         kept = self._non_maximum_suppression(candidates, max_grasps)
         X_OF = (X_FO.inverse() if X_FO is not None else RigidTransform())
         return [GraspCandidate(X_OG=X_OF @ candidate.pop("X_FG"),
@@ -518,6 +562,25 @@ class AntipodalGraspProposer:
                                 >= -config.palm_behind_tcp_m)
                              & (y >= 0.0) & (y <= config.max_opening_m))
         y_high = np.where(in_footprint, y, -np.inf).max(axis=1)
+        split = np.zeros(y_high.shape, bool)
+        if single_view:
+            # The extent may run across a gap the far finger fits into (a
+            # bar handle stands proud of its drawer front): also try the
+            # far contact at the end of the first run of points, the
+            # points beyond the gap then being obstacles like any other.
+            run_end = _first_run_end(y, in_footprint, y_low,
+                                     config.finger_thickness_m
+                                     + config.opening_margin_m)
+            gapped = np.flatnonzero(run_end < y_high - 1e-9)
+            if gapped.size:
+                rotations = np.concatenate([rotations, rotations[gapped]])
+                objects_G = np.concatenate([objects_G, objects_G[gapped]])
+                in_footprint = np.concatenate([
+                    in_footprint, in_footprint[gapped]
+                    & (y[gapped] <= run_end[gapped, None])])
+                y_low = np.concatenate([y_low, y_low[gapped]])
+                y_high = np.concatenate([y_high, run_end[gapped]])
+                split = np.concatenate([split, np.ones(gapped.size, bool)])
         with np.errstate(invalid="ignore"):
             widths = y_high - y_low
             usable = ((np.count_nonzero(in_footprint, axis=1) >= 2)
@@ -528,6 +591,7 @@ class AntipodalGraspProposer:
         rotations = rotations[usable]
         objects_G = objects_G[usable]
         in_footprint = in_footprint[usable]
+        split = split[usable]
         widths = widths[usable]
         shifts = 0.5 * (y_low[usable] + y_high[usable])
         objects_G[..., 1] -= shifts[:, None]
@@ -547,8 +611,9 @@ class AntipodalGraspProposer:
         if np.all(collides):
             return []
         keep = ~collides
-        rotations, objects_G, in_footprint = (
-            rotations[keep], objects_G[keep], in_footprint[keep])
+        rotations, objects_G, in_footprint, split = (
+            rotations[keep], objects_G[keep], in_footprint[keep],
+            split[keep])
         widths, centres, openings = widths[keep], centres[keep], openings[keep]
         if local_scene.shape[0]:
             clearances = self._gripper_distance(scene_G[keep], openings)
@@ -595,6 +660,7 @@ class AntipodalGraspProposer:
                 "antipodal_angle_deg": (None if single_view
                                         else math.degrees(worst_angle)),
                 "single_view": single_view,
+                "split_at_gap": bool(split[k]),
                 "scene_clearance_m": float(clearances[k]),
                 "gravity_lever_m": self._gravity_lever(centroid - centres[k],
                                                        R_FG[:, 1]),

@@ -61,6 +61,7 @@ import numpy as np
 from novaplan_drake.backends.vlm import contracts
 from novaplan_drake.backends.vlm.instructions import (
     InstructionParseError,
+    SingleActionTask,
     parse_instruction,
 )
 from novaplan_drake.backends.vlm.protocol import (
@@ -163,6 +164,9 @@ class EmbeddedVlmConfig:
     # ... and the two masks overlap at least this much (intersection over
     # union).
     generic_min_overlap: float = 0.35
+    # A drawer is opened (closed) when its front moved at least this toward
+    # (away from) the camera (m); NovaFlow's drawer task wants 8 cm.
+    slide_min_m: float = 0.06
 
     def validate(self) -> None:
         checks = [
@@ -180,6 +184,8 @@ class EmbeddedVlmConfig:
             (self.generic_success_tolerance_m > 0,
              f"generic_success_tolerance_m must be > 0, got "
              f"{self.generic_success_tolerance_m}"),
+            (self.slide_min_m > 0, f"slide_min_m must be > 0, got "
+                                   f"{self.slide_min_m}"),
             (0.0 <= self.generic_min_overlap <= 1.0,
              f"generic_min_overlap must be in [0, 1], got "
              f"{self.generic_min_overlap}"),
@@ -263,9 +269,11 @@ class EmbeddedVlm:
         return perceive(rgb, camera or self._camera, None, prior=prior,
                         config=self._perception, named=self._named)
 
-    def _note_names(self, *names) -> None:
-        """Adds NovaFlow's objects among `names` to those perceived."""
-        self._named.update(named_object_colours(n for n in names if n))
+    def _note_names(self, *names, drawers: bool = False) -> None:
+        """Adds NovaFlow's objects among `names` (with `drawers`, the
+        cabinet's drawers too) to those perceived."""
+        self._named.update(named_object_colours((n for n in names if n),
+                                                drawers=drawers))
 
     def _scene(self, contract, image, *, camera=None, prior=None,
                name="image") -> SceneGraph:
@@ -293,7 +301,9 @@ class EmbeddedVlm:
             task = parse_instruction(goal)
         except InstructionParseError as error:
             raise VlmCallError(contract, str(error), attempts=1) from None
-        self._note_names(*task.objects)
+        # A drawer is an object to see when the task is that drawer.
+        self._note_names(*task.objects,
+                         drawers=isinstance(task, SingleActionTask))
         return task
 
     # ----------------------------------------------------------------------
@@ -652,6 +662,9 @@ class EmbeddedVlm:
                 return (False, FailureMode.NO_CHANGE,
                         f"the {name} did not move ({1000 * moved:.0f} mm "
                         f"from the start image)")
+        if action.verb in ("open", "close") and before is not None and \
+                after.from_depth and before.from_depth:
+            return self._verify_slide(action, before, after, s1.camera)
         error_m, overlap, rise_px = compare_masks(s1, s2, track)
         resting = (f"resting {after.relation} "
                    f"{display_name(after.support)}" if after.relation
@@ -666,9 +679,10 @@ class EmbeddedVlm:
             # swings about the arm as the video's need not, so the pixels
             # would differ where the sub-goal does not.
             if shown:
+                words = _RELATION_WORDS.get(action.verb, "is on")
                 return (True, FailureMode.NONE,
-                        f"the {name} {_RELATION_WORDS.get(action.verb, 'is on')}"
-                        f" the {display_name(action.target)}: {where}")
+                        f"the {name} {words} the "
+                        f"{display_name(action.target)}: {where}")
         elif error_m <= c.generic_success_tolerance_m and \
                 overlap >= c.generic_min_overlap:
             return True, FailureMode.NONE, f"the {name} is in place: {where}"
@@ -685,6 +699,29 @@ class EmbeddedVlm:
         return (False, FailureMode.OTHER,
                 f"the {name} is elsewhere than the target image shows: "
                 f"{where}")
+
+    def _verify_slide(self, action, before, after, camera):
+        """A drawer opened (closed) when its front came toward (went away
+        from) the camera by at least `slide_min_m`, measured with depth in
+        the start and post-execution images. The video's last frame is not
+        compared: the hand that pulled still covers the front there."""
+        name = display_name(action.track_object)
+        travel = float(np.linalg.norm(after.position_W - before.position_W))
+        nearer = (np.linalg.norm(before.position_W - camera.position_W)
+                  - np.linalg.norm(after.position_W - camera.position_W))
+        wanted = 1.0 if action.verb == "open" else -1.0
+        moved = f"its front moved {100 * travel:.1f} cm"
+        state = "open" if action.verb == "open" else "closed"
+        if travel >= self._config.slide_min_m and wanted * nearer > 0:
+            return (True, FailureMode.NONE,
+                    f"the {name} is {state}: {moved} "
+                    f"{'toward' if nearer > 0 else 'away from'} the camera")
+        if travel < self._config.no_change_m:
+            return (False, FailureMode.NO_CHANGE,
+                    f"the {name} did not move ({moved})")
+        return (False, FailureMode.MISALIGNMENT,
+                f"the {name} moved too little or the wrong way to be "
+                f"{state}: {moved}")
 
     # ----------------------------------------------------------------------
     # recovery_policy

@@ -96,16 +96,25 @@ SUPPORT_UNKNOWN = "unknown"
 # `named`).
 OBJECT_NOUNS = ("mug", "rack", "cup", "saucer", "box", "can", "plant")
 UNCOLOURED_APPEARANCE = {"plant": ("green", "orange")}
+# The cabinet's drawer fronts (models/author_models.py DRAWER_COLOURS): seen
+# as objects only where the instruction is about a drawer itself (opening
+# one), not where a search looks into them for a block that may share
+# their colours.
+DRAWER_APPEARANCE = {"drawer_left": ("purple",), "drawer_right": ("green",)}
 OBJECT_KIND = "object"
 
 
-def named_object_colours(names) -> dict:
+def named_object_colours(names, *, drawers: bool = False) -> dict:
     """name -> palette colours, for the names of NovaFlow's objects among
-    `names` (blocks, bins and unknown names are left out)."""
+    `names` (blocks, bins and unknown names are left out); with `drawers`
+    the cabinet's drawers too."""
     found = {}
     for name in names:
         if name in UNCOLOURED_APPEARANCE:
             found[name] = tuple(UNCOLOURED_APPEARANCE[name])
+            continue
+        if drawers and name in DRAWER_APPEARANCE:
+            found[name] = tuple(DRAWER_APPEARANCE[name])
             continue
         noun, _, colour = name.partition("_")
         if noun in OBJECT_NOUNS and colour in PALETTE:

@@ -23,9 +23,10 @@ that are valid *now*, best first:
   assembly parts to perceive yet.
 - one sub-goal: done when the scene shows its relation, else the step.
   NovaFlow's objects: a mug hangs when it is off the table beside the rack
-  (within the rack's measured footprint and the mug's size); a pour is done
-  once a pour of that can over that target was executed (no image shows
-  the water) and the can is in view again; an object put into a box is done
+  (within the rack's measured footprint and the mug's size); a pour, or a
+  drawer's opening or closing, is done once it was executed (no image
+  shows the water, nor the drawer's travel without a cabinet model) and
+  the object is in view again; an object put into a box is done
   once the put was executed and it is no longer in view (it went in).
 
 Each step is an `Action` with the structured fields the twin video model
@@ -587,7 +588,10 @@ def _single_done(action, obj, scene: SceneGraph, history) -> bool:
     target = scene.get(action.target) if action.target else None
     if action.verb == "hang":
         return obj is not None and _hangs_on(obj, target)
-    if action.verb == "pour":
+    if action.verb in ("pour", "open", "close"):
+        # No single image shows a pour, nor how far a drawer runs on its
+        # slide without a model of the cabinet: done once executed (the
+        # step's verification compared it with the target image).
         return obj is not None and _executed(history, action)
     if obj is None:
         # Put into a closed box: it went in where no camera sees it.
