@@ -61,6 +61,7 @@ import numpy as np
 from novaplan_drake.backends.vlm import contracts
 from novaplan_drake.backends.vlm.instructions import (
     InstructionParseError,
+    SearchTask,
     SingleActionTask,
     parse_instruction,
 )
@@ -301,9 +302,17 @@ class EmbeddedVlm:
             task = parse_instruction(goal)
         except InstructionParseError as error:
             raise VlmCallError(contract, str(error), attempts=1) from None
-        # A drawer is an object to see when the task is that drawer.
-        self._note_names(*task.objects,
-                         drawers=isinstance(task, SingleActionTask))
+        self._note_names(*task.objects)
+        if isinstance(task, (SingleActionTask, SearchTask)):
+            # The drawers are objects to see when the task opens them, but
+            # for one whose front has the colour of a block the task
+            # names (that block would be taken for its front).
+            colours = {n.partition("_")[2] for n in task.objects}
+            self._named.update({
+                n: c for n, c in named_object_colours(
+                    self._config.drawers, drawers=True).items()
+                if not colours & set(c) and (
+                    isinstance(task, SearchTask) or n in task.objects)})
         return task
 
     # ----------------------------------------------------------------------
@@ -529,7 +538,14 @@ class EmbeddedVlm:
         s0 = self._scene(contract, start, camera=camera, name="start image")
         s1 = self._scene(contract, current, camera=camera,
                          name="post-execution image")
-        s2 = self._scene(contract, target, camera=camera, prior=s0,
+        # A target the catalogue cannot see (the cabinet's top): the
+        # target image is read against the scene as it is now, so that an
+        # object standing where the video put it is known at the height it
+        # now has (with depth) instead of on a support hypothesis it lacks.
+        unseen_target = bool(action.target) and action.target not in s1 \
+            and action.target != "table"
+        s2 = self._scene(contract, target, camera=camera,
+                         prior=s1 if unseen_target else s0,
                          name="target image")
         success, mode, reason = self._verify(action, s0, s1, s2)
         if errs:
