@@ -127,7 +127,13 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
 
     # The motion source, then the safety filters and the joint impedance
     # controller (the same command chain as every other stack).
-    motion = AddMotionSourceStack(builder, station, scenario, arm_model)
+    motion_config = None
+    if task.return_to_ready and scenario.initial_arm_positions:
+        from novaplan_drake.motion_source import MotionSourceConfig
+        motion_config = MotionSourceConfig(return_configuration=list(
+            scenario.initial_arm_positions))
+    motion = AddMotionSourceStack(builder, station, scenario, arm_model,
+                                  config=motion_config)
     source = motion.motion_source
 
     # Wiring: ports only.

@@ -8,7 +8,11 @@ On an execute command with a new valid GroundedMotion, `MotionSource`
      timed within the FR3's joint limits (planning/transit.py);
   2. approach: moves the TCP straight to the first pose X_WE[0];
   3. track: follows the grounded X_WE(t) and the gripper schedule;
-  4. retreat: lifts the TCP along world z, then holds.
+  4. retreat: lifts the TCP along world z, then holds;
+  5. return (only with `return_configuration`): a collision-free transit
+     back to that configuration (the ready pose), so that the arm is out of
+     the camera's view for the next observation (it would park over an
+     opened drawer and hide what lies in it).
 Steps 2-4 run Drake's differential IK through a DifferentialIkTrajectorySource
 that this system drives as a component (its own context, its forced update),
 so the per-step IK, its limits and its failure detection are that system's.
@@ -72,6 +76,7 @@ class MotionPhase:
     APPROACH = "approach"
     TRACK = "track"
     RETREAT = "retreat"
+    RETURN = "return"
     DONE = "done"
     FAILED = "failed"
 
@@ -113,6 +118,10 @@ class MotionSourceConfig:
     reachability_samples: int = 5
     # A phase that runs this long past its planned duration has failed, s.
     timeout_margin: float = 5.0
+    # After the retreat, transit back to these joint positions (rad; empty:
+    # stay where the retreat ended). A return that cannot be planned ends
+    # the motion where it is, with a note: the step itself is done.
+    return_configuration: list[float] = dc.field(default_factory=list)
 
 
 @dc.dataclass(frozen=True)
@@ -273,6 +282,12 @@ class MotionSource(LeafSystem):
         self._config = config
         self._period = config.ik.period
         self._num_joints = model.num_joints
+        if config.return_configuration and len(
+                config.return_configuration) != self._num_joints:
+            raise ValueError(
+                f"MotionSourceConfig.return_configuration must have "
+                f"{self._num_joints} joint positions, got "
+                f"{len(config.return_configuration)}")
         self._plant = model.plant
         self._plant_context = self._plant.CreateDefaultContext()
         self._check_models_agree(model, collision_model)
@@ -376,7 +391,7 @@ class MotionSource(LeafSystem):
                 and motion.id != new.last_started_id
                 and new.status != MotionStatus.RUNNING):
             self._start(new, motion, q_measured, now)
-        if new.phase == MotionPhase.TRANSIT:
+        if new.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             self._step_transit(new, q_measured, now)
         if new.phase in (MotionPhase.APPROACH, MotionPhase.TRACK,
                          MotionPhase.RETREAT):
@@ -573,7 +588,8 @@ class MotionSource(LeafSystem):
 
     def _end_phase(self, new: MotionSourceState, now: float):
         if new.phase in (MotionPhase.TRANSIT, MotionPhase.APPROACH,
-                         MotionPhase.TRACK, MotionPhase.RETREAT):
+                         MotionPhase.TRACK, MotionPhase.RETREAT,
+                         MotionPhase.RETURN):
             new.phase_durations = {**new.phase_durations,
                                    new.phase: now - new.phase_start_time}
 
@@ -600,7 +616,9 @@ class MotionSource(LeafSystem):
         if error[worst] <= config.transit_goal_tolerance:
             self._end_phase(new, now)
             self._hold(new, new.transit.q_goal, now)
-            if new.approach is not None:
+            if new.phase == MotionPhase.RETURN:
+                self._finish(new)
+            elif new.approach is not None:
                 self._begin_tracking_phase(new, MotionPhase.APPROACH,
                                            new.approach, now)
             else:
@@ -659,12 +677,39 @@ class MotionSource(LeafSystem):
         elif phase == MotionPhase.TRACK and config.retreat_height > 0:
             self._begin_tracking_phase(new, MotionPhase.RETREAT,
                                        self._retreat_trajectory(new), now)
+        elif config.return_configuration and self._begin_return(
+                new, now):
+            return
         else:
-            new.phase = MotionPhase.DONE
-            new.status = MotionStatus.DONE
-            durations = ", ".join(f"{name} {seconds:.2f} s" for name, seconds
-                                  in new.phase_durations.items())
-            new.reason = f"motion {new.motion_id} done ({durations})"
+            self._finish(new)
+
+    def _finish(self, new: MotionSourceState):
+        new.phase = MotionPhase.DONE
+        new.status = MotionStatus.DONE
+        durations = ", ".join(f"{name} {seconds:.2f} s" for name, seconds
+                              in new.phase_durations.items())
+        new.reason = f"motion {new.motion_id} done ({durations})"
+
+    def _begin_return(self, new: MotionSourceState, now: float) -> bool:
+        """Plans the transit back to `return_configuration`; False (with a
+        note) when there is none."""
+        q_goal = np.asarray(self._config.return_configuration, dtype=float)
+        q_now = new.tracking.q
+        if np.max(np.abs(q_now - q_goal)) <= \
+                self._config.transit_goal_tolerance:
+            return False
+        plan = plan_transit_to_configuration(
+            self._model, self._collision_model, q_now, q_goal,
+            new.gripper_opening, self._config.transit)
+        if not plan.success:
+            new.notes = new.notes + (f"no return to the ready pose: "
+                                     f"{plan.reason}",)
+            return False
+        new.transit = plan
+        new.approach = None
+        new.phase = MotionPhase.RETURN
+        new.phase_start_time = now
+        return True
 
     def _check_command_collision(self, new, now, elapsed, q_previous):
         collision_model = self._collision_model
@@ -716,7 +761,7 @@ class MotionSource(LeafSystem):
 
     def _calc_q_desired(self, context, output):
         state = self._state(context)
-        if state.phase == MotionPhase.TRANSIT:
+        if state.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             output.SetFromVector(state.transit.trajectory.position(
                 context.get_time() - state.phase_start_time))
             return
@@ -732,7 +777,7 @@ class MotionSource(LeafSystem):
 
     def _calc_v_desired(self, context, output):
         state = self._state(context)
-        if state.phase == MotionPhase.TRANSIT:
+        if state.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             output.SetFromVector(state.transit.trajectory.velocity(
                 context.get_time() - state.phase_start_time))
             return
@@ -745,7 +790,7 @@ class MotionSource(LeafSystem):
 
     def _calc_a_desired(self, context, output):
         state = self._state(context)
-        if state.phase == MotionPhase.TRANSIT:
+        if state.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             output.SetFromVector(state.transit.trajectory.acceleration(
                 context.get_time() - state.phase_start_time))
             return

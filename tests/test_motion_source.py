@@ -183,6 +183,23 @@ class TestMotionSource(MotionSourceHarness):
         self.assertEqual(self.report().status, MotionStatus.DONE)
         np.testing.assert_allclose(self.q_desired(), q_done)
 
+    def test_return_configuration_adds_a_transit_home(self):
+        """With a return configuration the motion ends back at it."""
+        self.make(MotionSourceConfig(return_configuration=list(FR3_Q_READY)))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          grasp_and_lift())
+        phases = self.step(4000)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.DONE, report.reason)
+        self.assertEqual(phases, [MotionPhase.TRANSIT, MotionPhase.APPROACH,
+                                  MotionPhase.TRACK, MotionPhase.RETREAT,
+                                  MotionPhase.RETURN, MotionPhase.DONE])
+        self.assertIn("return", report.phase_durations)
+        np.testing.assert_allclose(self.q_desired(), FR3_Q_READY, atol=0.02)
+        with self.assertRaisesRegex(ValueError, "return_configuration"):
+            MotionSource(self.model, self.collision_model,
+                         MotionSourceConfig(return_configuration=[0.0]))
+
     def test_transit_command_is_smooth_and_collision_free(self):
         """Around a planted box the transit's q/v/a agree and stay free."""
         self.collision_model.set_obstacle_boxes([ObstacleBox(

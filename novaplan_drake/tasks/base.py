@@ -62,6 +62,10 @@ class Task:
     observes: bool = False
     # How often (simulated s) the runner should call observe().
     observation_period: float = 0.05
+    # Whether the arm goes back to its ready pose after each step, out of
+    # the camera's view (MotionSourceConfig.return_configuration): where
+    # it would otherwise park over what the next observation must see.
+    return_to_ready: bool = False
 
     def load_scenario(self, scenario_text: str = "{}"):
         """The task's scenario, with a YAML override (e.g. "{cameras: {}}")."""

@@ -76,6 +76,9 @@ class SearchTask(Task):
                         "and put it on top of the cabinet.")
     target: str = "block_blue"
     place_target: str = "cabinet"
+    # After opening a drawer the arm would hover over it and hide what it
+    # holds from the front camera.
+    return_to_ready: bool = True
     drawers: tuple = ("drawer_left", "drawer_right")
     # The drawer that hid the object this episode (set by
     # apply_initial_poses; None: judged from the state alone).
