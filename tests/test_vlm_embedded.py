@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from station_scenes import render, scenario_with
 
 from novaplan_drake.backends.embedded.twin_video import (
     PlantSnapshotSource,
@@ -34,7 +35,6 @@ from novaplan_drake.backends.vlm import (
 )
 from novaplan_drake.backends.vlm.scene_graph import CameraModel
 from novaplan_drake.imagine import station_observation
-from novaplan_drake.scenario import load_scenario
 from novaplan_drake.station import station_plant
 from novaplan_drake.types import (
     Action,
@@ -46,27 +46,6 @@ from novaplan_drake.types import (
 S = 0.0508  # the blocks' edge (m)
 STACK = "Stack the red, green, blue and yellow blocks in that order from " \
         "the bottom"
-
-
-def _model(name, xyz, yaw_deg=0.0):
-    pose = (f"{{translation: {[float(v) for v in xyz]}, rotation: !Rpy "
-            f"{{deg: [0, 0, {yaw_deg}]}}}}")
-    return (f"- add_model: {{name: {name}, file: package://novaplan_models/"
-            f"scene/{name}.sdf, default_free_body_pose: {{{name}: {pose}}}}}"
-            f"\n")
-
-
-def scenario_with(objects):
-    """PickPlace with exactly these objects: (name, xyz[, yaw_deg])."""
-    text = ("directives:\n- add_directives: {file: package://"
-            "novaplan_models/station.dmd.yaml}\n"
-            + "".join(_model(*o) for o in objects))
-    return load_scenario(filename="scenarios.yaml",
-                         scenario_name="PickPlace", scenario_text=text)
-
-
-def render(objects):
-    return station_observation(scenario_with(objects))[2]
 
 
 def on_table(name, x, y, yaw_deg=0.0):

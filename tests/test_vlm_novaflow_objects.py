@@ -11,6 +11,7 @@ frame is.
 
 import numpy as np
 import pytest
+from station_scenes import render
 
 from novaplan_drake.backends.vlm import EmbeddedVlm, validate_reply
 from novaplan_drake.backends.vlm.instructions import (
@@ -32,25 +33,6 @@ CUP = "Put the green cup on the yellow saucer."
 WATER = "Water the plant with the blue watering can."
 RACK_XY = (0.62, 0.12)
 SAUCER_XY = (0.60, 0.0)
-
-
-def _model(name, xyz, yaw_deg=0.0):
-    pose = (f"{{translation: {[float(v) for v in xyz]}, rotation: !Rpy "
-            f"{{deg: [0, 0, {yaw_deg}]}}}}")
-    return (f"- add_model: {{name: {name}, file: package://novaplan_models/"
-            f"scene/{name}.sdf, default_free_body_pose: {{{name}: {pose}}}}}"
-            f"\n")
-
-
-def render(objects):
-    """The front camera's Observation of the PickPlace station holding
-    exactly these objects: (name, xyz[, yaw_deg])."""
-    text = ("directives:\n- add_directives: {file: package://"
-            "novaplan_models/station.dmd.yaml}\n"
-            + "".join(_model(*o) for o in objects))
-    scenario = load_scenario(filename="scenarios.yaml",
-                             scenario_name="PickPlace", scenario_text=text)
-    return station_observation(scenario)[2]
 
 
 def hang_scene(mug_xyz, mug_yaw=0.0):

@@ -591,7 +591,8 @@ def _single_done(action, obj, scene: SceneGraph, history) -> bool:
     if action.verb in ("pour", "open", "close"):
         # No single image shows a pour, nor how far a drawer runs on its
         # slide without a model of the cabinet: done once executed (the
-        # step's verification compared it with the target image).
+        # step's verification judged it: the can set down where the video
+        # put it, the drawer's front come out).
         return obj is not None and _executed(history, action)
     if obj is None:
         # Put into a closed box: it went in where no camera sees it.
