@@ -119,6 +119,22 @@ class HangGoalTest(unittest.TestCase):
 
 
 class HangRolloutTest(unittest.TestCase):
+    def test_a_wrong_object_is_one_the_hand_can_pinch(self):
+        """A free rack is the mug's only neighbour but wider than the
+        hand's thumb reaches: the wrong-object artifact is dropped, and the
+        rollout moves the mug (it raised 'thumb cannot reach' before)."""
+        import dataclasses as dc
+        objects = _scene()
+        objects["rack_blue"] = dc.replace(objects["rack_blue"],
+                                          movable=True)
+        plan = plan_rollout(HANG, objects, RigidTransform([1.1, 0.0, 0.5]),
+                            TwinVideoConfig(severity="custom",
+                                            artifact_probabilities={
+                                                "wrong_object": 1}),
+                            np.random.default_rng(3))
+        self.assertEqual(plan.moved_object, "mug_red")
+        self.assertNotIn("wrong_object", plan.artifacts)
+
     def test_the_handle_slides_onto_the_arm(self):
         objects = _scene()
         plan = plan_rollout(HANG, objects, RigidTransform([1.1, 0.0, 0.5]),

@@ -892,8 +892,11 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                 artifacts.append(name)
     moved = action.track_object
     if "wrong_object" in artifacts:
+        # The nearest other object the hand can pinch (a rack or a saucer
+        # is wider than its thumb reaches).
         others = [name for name, other in objects.items()
-                  if name != moved and other.movable]
+                  if name != moved and other.movable
+                  and min(other.half_extents[:2]) <= MAX_PINCH_HALF_WIDTH]
         if others:
             distances = [np.linalg.norm(objects[o].center_W()
                                         - objects[moved].center_W())
