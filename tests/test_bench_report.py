@@ -14,6 +14,7 @@ from novaplan_drake.bench.report import (
     ROBUSTNESS_PNG,
     SUCCESS_PNG,
     aggregate,
+    build_report,
     wilson_interval,
     write_report,
 )
@@ -155,6 +156,44 @@ class TestReport(unittest.TestCase):
             printed = json.loads(stdout.getvalue())
             self.assertEqual(printed["rows"], json.loads(json.dumps(
                 report["rows"])))
+
+    def test_several_folders_are_one_report(self):
+        """Two folders: the later one's record of an episode wins, the
+        other episodes of both count, the sessions of both are listed and
+        the files go to --out."""
+        with tempfile.TemporaryDirectory() as folder:
+            first, second, out = (Path(folder) / n for n in ("a", "b", "c"))
+            first.mkdir()
+            write_benchmark(first)
+            second.mkdir()
+            before = build_report(first)
+            # A rerun of one failed novaplan episode that now succeeds,
+            # and one new seed.
+            records = [json.loads(line) for line in (
+                first / EPISODES_FILE).read_text().splitlines()]
+            failed = next(r for r in records if r["method"] == "novaplan"
+                          and r["severity"] == "default"
+                          and not r["success"])
+            rerun = dict(failed, success=True)
+            extra = dict(failed, seed=99, success=False)
+            with open(second / EPISODES_FILE, "w") as f:
+                for record in (rerun, extra):
+                    f.write(json.dumps(record) + "\n")
+            stdout = io.StringIO()
+            with contextlib.redirect_stdout(stdout):
+                self.assertEqual(main(["bench", "report", str(first),
+                                       str(second), "--out", str(out),
+                                       "--json"]), 0)
+            report = json.loads(stdout.getvalue())
+            self.assertEqual(report["episodes"], before["episodes"] + 1)
+            self.assertEqual(report["superseded"], 1)
+            rows = {(r["method"], r["severity"]): r for r in report["rows"]}
+            novaplan = rows["novaplan", "default"]
+            self.assertEqual((novaplan["successes"], novaplan["trials"]),
+                             (8, 11))
+            self.assertTrue((out / REPORT_MD).exists())
+            self.assertIn(str(second), (out / REPORT_MD).read_text())
+            self.assertFalse((second / REPORT_MD).exists())
 
     def test_missing_folder_is_an_error(self):
         """A folder without episodes.jsonl is a clean CLI error."""

@@ -14,6 +14,12 @@ wrote them and writes:
     DIR/robustness.png   success by severity for each task and method
                          (when there are several severities)
 
+`novaplan bench report DIR DIR2 ... [--out OUT]` reports several folders
+as one (runs made in pieces: other seeds, other machines, a rerun of some
+episodes on newer code): an episode recorded in more than one folder is
+taken from the last folder given, and the sessions of all are listed. The
+files then go to OUT (default: the first folder).
+
 The Wilson interval rather than the normal one: at 10 trials and rates
 near 0 or 1 the normal interval leaves [0, 1] and collapses to a point at
 10/10; Wilson's stays inside and keeps an honest width.
@@ -164,11 +170,33 @@ def missing_episodes(records: list, meta: dict) -> list:
     return [key.name for key in sorted(planned - recorded)]
 
 
-def build_report(out) -> dict:
-    """The aggregate of DIR (what --json prints)."""
+def read_folders(folders):
+    """(EpisodeRecords, run meta) of one or more benchmark folders: per
+    episode key the record of the last folder that has it, and every
+    folder's sessions (the planned grids of all)."""
+    folders = [Path(folder) for folder in folders]
+    merged = read_episode_records(folders[0] / EPISODES_FILE)
+    meta = dict(read_run_meta(folders[0]))
+    meta["sessions"] = list(meta.get("sessions", []))
+    for folder in folders[1:]:
+        later = read_episode_records(folder / EPISODES_FILE)
+        replaced = later.keys()
+        kept = [r for r in merged.records
+                if EpisodeKey.from_record(r) not in replaced]
+        merged.superseded += len(merged.records) - len(kept)
+        merged.records = kept + later.records
+        merged.bad_lines += later.bad_lines
+        merged.duplicates += later.duplicates
+        merged.superseded += later.superseded
+        meta["sessions"] += read_run_meta(folder).get("sessions", [])
+    return merged, meta
+
+
+def build_report(out, *more) -> dict:
+    """The aggregate of DIR, or of several folders (see the module
+    docstring; what --json prints)."""
     out = Path(out)
-    episodes = read_episode_records(out / EPISODES_FILE)
-    meta = read_run_meta(out)
+    episodes, meta = read_folders((out,) + more)
     rows = aggregate(episodes.records)
     sessions = meta.get("sessions", [])
     throughput = summarise_sessions(sessions) if sessions else {}
@@ -201,6 +229,7 @@ def build_report(out) -> dict:
               for r in episodes.records if r.get("error") is not None]
     return {
         "out": str(out),
+        "folders": [str(Path(folder)) for folder in (out,) + more],
         "episodes": len(episodes.records),
         "bad_lines": episodes.bad_lines,
         "duplicates": episodes.duplicates,
@@ -231,8 +260,12 @@ def _rate(row) -> str:
 
 
 def format_markdown(report: dict) -> str:
+    folders = report.get("folders", [report["out"]])
+    source = (f"`{EPISODES_FILE}`" if len(folders) < 2 else
+              f"the `{EPISODES_FILE}` of {', '.join(folders)} (an episode "
+              f"in several from the last)")
     lines = ["# Task benchmark", "",
-             f"{report['episodes']} episodes from `{EPISODES_FILE}`. "
+             f"{report['episodes']} episodes from {source}. "
              "Success is judged on ground truth; the interval is the 95% "
              "Wilson score interval. Wall time is per episode (build, "
              "simulate, score).", ""]
@@ -405,14 +438,19 @@ def plot_robustness(path: Path, table: dict):
     plt.close(figure)
 
 
-def write_report(out) -> dict:
-    """Writes report.md, report.csv and the figures into DIR; returns the
-    aggregate (with the paths written under "files")."""
+def write_report(out, *more, to=None) -> dict:
+    """Writes report.md, report.csv and the figures into DIR (or `to`);
+    returns the aggregate (with the paths written under "files"). With
+    more folders, they are reported as one (see the module docstring)."""
     out = Path(out)
-    if not (out / EPISODES_FILE).exists():
-        raise FileNotFoundError(f"{out / EPISODES_FILE} does not exist; "
-                                f"run `novaplan bench tasks --out {out}`")
-    report = build_report(out)
+    for folder in (out,) + tuple(Path(m) for m in more):
+        if not (folder / EPISODES_FILE).exists():
+            raise FileNotFoundError(
+                f"{folder / EPISODES_FILE} does not exist; run `novaplan "
+                f"bench tasks --out {folder}`")
+    report = build_report(out, *more)
+    out = Path(to) if to is not None else out
+    out.mkdir(parents=True, exist_ok=True)
     files = {"markdown": out / REPORT_MD, "csv": out / REPORT_CSV}
     files["markdown"].write_text(format_markdown(report))
     write_csv(files["csv"], report["rows"])
@@ -427,15 +465,21 @@ def write_report(out) -> dict:
 
 
 def add_bench_report_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("dir", help="the folder `novaplan bench tasks "
-                                    "--out` wrote")
+    parser.add_argument("dir", nargs="+",
+                        help="the folder `novaplan bench tasks --out` "
+                             "wrote; several are reported as one (an "
+                             "episode in more than one is taken from the "
+                             "last)")
+    parser.add_argument("--out", default=None,
+                        help="where to write the report's files (default: "
+                             "the first folder)")
     parser.add_argument("--json", action="store_true",
                         help="print the aggregate as one JSON object")
 
 
 def run_bench_report_command(args) -> int:
-    """`novaplan bench report DIR [--json]`."""
-    report = write_report(args.dir)
+    """`novaplan bench report DIR [DIR ...] [--out OUT] [--json]`."""
+    report = write_report(*args.dir, to=args.out)
     if args.json:
         print(json.dumps(report, sort_keys=True))
     else:
