@@ -421,3 +421,23 @@ class TestModel:
             for attribute in (".hidden", ".metadata"):  # GeneratedVideo's
                 assert not re.search(re.escape(attribute) + r"\b", text), \
                     (name, attribute)
+
+
+def test_a_block_anywhere_in_its_bin_is_in_it():
+    """Sorting's sub-goal: in the bin is in it, 3 cm off the centre the
+    video aimed at or not; beside the bin is not."""
+    bin_red = ("bin_red", (0.55, 0.10, 0.0))
+    floor = 0.005 + S / 2
+    start = render([bin_red, on_table("block_red", 0.40, -0.12)])
+    target = render([bin_red, ("block_red", (0.55, 0.10, floor))])
+    off_centre = render([bin_red, ("block_red", (0.58, 0.10, floor))])
+    beside = render([bin_red, on_table("block_red", 0.55, -0.05)])
+    action = Action("Put the red block into the red bin.", "block_red",
+                    object="block_red", target="bin_red", relation="in")
+    vlm = EmbeddedVlm()
+    inside = vlm.transition_verification(action, start, off_centre,
+                                         target.rgb)
+    assert inside.success, inside.reason
+    assert "in the red bin" in inside.reason
+    outside = vlm.transition_verification(action, start, beside, target.rgb)
+    assert not outside.success

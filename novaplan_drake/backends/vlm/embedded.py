@@ -32,7 +32,8 @@ Verification compares the track object's pose in the post-execution image
 with its pose in the target image, both from the same silhouette estimator
 (so their biases cancel), or, for a block put on a block, with the sub-goal
 centred on that block (an imagined target can be off itself): success within `success_tolerance_m` (1 cm) at
-the same support height; `misalignment` up to `misalignment_max_m`;
+the same support height, or for a block put into a bin, resting on that
+bin's floor anywhere between its walls; `misalignment` up to `misalignment_max_m`;
 `slippage` when it rests lower than the target shows (dropped, slipped
 off); `no_change` when it did not move from the start image (or
 `wrong_object` when something else did); `other` otherwise. Recovery reads
@@ -631,6 +632,22 @@ class EmbeddedVlm:
             return (False, FailureMode.OTHER,
                     f"the {name} rests {100 * level:.1f} cm higher than in "
                     f"the target: {where}")
+        # Into a bin: anywhere on its floor is in it (the sorting goal); the
+        # centre the sub-goal pose names is only where the video aimed.
+        container = s1.get(action.target) if action.target else None
+        if (action.relation in ("in", "inside") and container is not None
+                and container.kind == "bin"
+                and after.support == action.target
+                and after.relation == "in"):
+            if disturbed:
+                others = ", ".join(f"the {display_name(o)} moved "
+                                   f"{100 * d:.1f} cm" for o, d in disturbed)
+                return (False, FailureMode.OTHER,
+                        f"the {name} is in the {display_name(action.target)}"
+                        f" ({where}) but {others}")
+            return (True, FailureMode.NONE,
+                    f"the {name} is in the {display_name(action.target)}: "
+                    f"{where}")
         turned = None
         # The yaw is judged against the target image, except for a block on
         # a block: "on the red block" fixes no yaw, and the imagined one is
