@@ -77,6 +77,14 @@ def slow_episode(**kwargs):
     return fake_episode(**kwargs, sleep=0.4)
 
 
+def hanging_episode(**kwargs):
+    """Writes its worker's pid beside its run directory, then runs for a
+    minute (long enough to be interrupted)."""
+    Path(kwargs["run_dir"]).parent.joinpath(
+        f"pid_{kwargs['seed']}").write_text(str(os.getpid()))
+    return fake_episode(**kwargs, sleep=60.0)
+
+
 def stable(record: dict) -> dict:
     return {k: v for k, v in record.items() if k not in VOLATILE}
 
@@ -313,6 +321,51 @@ class TestRunner(unittest.TestCase):
             keys = [EpisodeKey.from_record(r) for r in read_lines(path)]
             self.assertEqual(len(keys), 6)
             self.assertEqual(len(set(keys)), 6)
+
+    def test_sigterm_stops_the_workers(self):
+        """SIGTERM of the runner alone: it exits 143 and its worker does not
+        run on orphaned."""
+        with tempfile.TemporaryDirectory() as out:
+            runner = run_cli(["--method", "novaplan", "--trials", "1",
+                              "--workers", "1", "--out", out,
+                              "--episode-function",
+                              "test_bench_runner:hanging_episode"],
+                             start_new_session=True)
+            try:
+                pid_file = Path(out, "runs", "pid_0")
+                deadline = time.monotonic() + 45
+                while not pid_file.exists() or not pid_file.read_text():
+                    if runner.poll() is not None:
+                        self.fail(f"the runner ended early: "
+                                  f"{runner.communicate()}")
+                    self.assertLess(time.monotonic(), deadline)
+                    time.sleep(0.05)
+                worker = int(pid_file.read_text())
+                runner.send_signal(signal.SIGTERM)
+                _, stderr = runner.communicate(timeout=30)
+                self.assertEqual(runner.returncode, 143, stderr)
+                self.assertIn("interrupted", stderr)
+                deadline = time.monotonic() + 10
+                while _alive(worker):
+                    self.assertLess(time.monotonic(), deadline,
+                                    "the worker outlived the runner")
+                    time.sleep(0.1)
+            finally:
+                if runner.poll() is None:
+                    os.killpg(runner.pid, signal.SIGKILL)
+                    runner.communicate()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped by its parent) counts as gone.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
 
 
 if __name__ == "__main__":

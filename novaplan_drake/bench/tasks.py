@@ -41,6 +41,7 @@ import platform
 import shutil
 import socket
 import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -475,8 +476,25 @@ def _process_pool_outcomes(work, call_arguments, workers: int,
                         yield key, None
                 pool.shutdown(wait=True)
                 pool = make_pool()
+    except BaseException:
+        # Interrupted (Ctrl-C, a SIGTERM the command turned into an exit,
+        # or the consumer stopped): the episodes in flight are lost either
+        # way, so their workers are stopped rather than waited for (they
+        # would run on, orphaned, after a kill of the runner).
+        _terminate_workers(pool)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _terminate_workers(pool) -> None:
+    """Terminates a ProcessPoolExecutor's worker processes (the executor
+    has no public way before Python 3.14's terminate_workers)."""
+    for process in list(getattr(pool, "_processes", {}).values()):
+        if process.is_alive():
+            process.terminate()
+    for process in list(getattr(pool, "_processes", {}).values()):
+        process.join(timeout=5)
 
 
 def _code_paths() -> list:
@@ -844,7 +862,16 @@ def add_bench_tasks_arguments(parser: argparse.ArgumentParser):
 
 def run_bench_tasks_command(args) -> int:
     """`novaplan bench tasks`; 0 when the grid is complete, 1 if episodes
-    were lost (rerun to resume them), 2 on bad arguments."""
+    were lost (rerun to resume them), 2 on bad arguments, 130 or 143 when
+    interrupted (Ctrl-C, SIGTERM: the workers are stopped too)."""
+    import signal
+
+    def terminated(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, terminated)
     try:
         summary = run_benchmark(
             out=args.out,
@@ -862,11 +889,14 @@ def run_bench_tasks_command(args) -> int:
     except BenchError as error:
         print(f"novaplan: error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interruption:
         print(f"\nnovaplan: interrupted; the finished episodes are in "
               f"{args.out}; rerun with the same --out to resume",
               file=sys.stderr)
-        return 130
+        return 143 if str(interruption).startswith("signal") else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
