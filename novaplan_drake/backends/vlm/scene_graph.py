@@ -3,7 +3,8 @@
 What the embedded reasoner knows beforehand is what a person told a real
 vision-language model in its prompt: the task's object catalogue (2-inch
 cubes `block_<colour>` and open sorting bins `bin_<colour>`, see
-models/author_models.py) and its colour palette. What it reads is the image:
+models/author_models.py; the nouns of NovaFlow's objects and the look of
+the plant and of the cabinet's drawer fronts) and its colour palette. What it reads is the image:
 an `Observation` (rgb, depth, intrinsics, X_WC) or a bare RGB array (a
 video frame) seen by a known camera. It never reads simulator state, labels
 or any hidden channel of a generated video (shared/DESIGN.md section 5).
@@ -41,7 +42,13 @@ Perception, per image:
    `unknown` (held, tilted or in the air). An object known from a `prior`
    graph whose silhouette is unchanged keeps its prior height.
    `inside_drawer` is reserved for catalogue drawers (no drawer models yet).
-5. Visibility. `visible_fraction` is the observed area over the area of
+5. NovaFlow's objects an instruction names (`named`: mug_red, plant, the
+   drawer to open, ...) take their colours away from blocks and bins and
+   are perceived whole: the largest region of each colour (with its
+   fragments), posed with depth by its lifted points (footprint centre,
+   2nd-98th height percentiles), resting on the table or on another
+   object whose top is at its bottom; without depth only the mask.
+6. Visibility. `visible_fraction` is the observed area over the area of
    the fitted silhouette; `occluded_by` names the objects (or "hand") that
    cover the missing part; `truncated` marks masks cut by the image border.
 
