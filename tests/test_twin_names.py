@@ -29,3 +29,44 @@ def test_names_are_left_alone_when_not_one_container_matches():
     two_yellow = SORTING + ("box_yellow",)
     assert resolve_scene_name("bin_yellow", two_yellow) == "bin_yellow"
     assert resolve_scene_name("", SORTING) == ""
+
+
+def test_a_block_goes_into_the_slot_square_to_it():
+    """The tight slot takes a block only square to its pocket: the goal
+    turns the block to the slot's yaw plus the nearest quarter turn; an open
+    bin keeps the block's own yaw."""
+    import numpy as np
+    from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+    from novaplan_drake.backends.embedded.twin_video import (
+        SceneObject,
+        goal_pose,
+    )
+
+    def placed(name, yaw, xy, half):
+        return SceneObject(
+            name, RigidTransform(RotationMatrix.MakeZRotation(yaw),
+                                 [*xy, 0.0]),
+            np.array([-half, -half, 0.0]), np.array([half, half, 0.03]))
+
+    block = SceneObject(
+        "block_yellow", RigidTransform(RotationMatrix.MakeZRotation(
+            np.radians(50)), [0.4, -0.1, 0.0254]),
+        np.full(3, -0.0254), np.full(3, 0.0254))
+    objects = {"block_yellow": block,
+               "slot_yellow": placed("slot_yellow", np.radians(10),
+                                     (0.6, 0.1), 0.06),
+               "bin_red": placed("bin_red", np.radians(10), (0.6, -0.1),
+                                 0.08)}
+
+    def yaw_into(target):
+        action = Action(text=f"put the yellow block into the {target}",
+                        track_object="block_yellow", verb="pick_place",
+                        object="block_yellow", target=target, relation="in")
+        return np.degrees(RollPitchYaw(goal_pose(
+            action, objects, "block_yellow").rotation()).yaw_angle())
+
+    # 50 degrees: the slot's 10 plus a quarter turn (100) is 50 away, the
+    # slot's 10 is 40 away.
+    assert abs(yaw_into("slot_yellow") - 10.0) < 1e-6
+    assert abs(yaw_into("bin_red") - 50.0) < 1e-6

@@ -514,6 +514,15 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
     elif relation == "in":
         floor = target.bottom_z() + 0.005
         p = np.append(target.center_W()[:2], floor + half_height)
+        if target.name.partition("_")[0] == "slot":
+            # A tight square pocket takes the object only square to it:
+            # turned to the slot's yaw plus the quarter turn nearest its
+            # own (a cube repeats every quarter turn).
+            slot_yaw = RollPitchYaw(target.X_WO.rotation()).yaw_angle()
+            yaw = min((slot_yaw + k * np.pi / 2 for k in range(4)),
+                      key=lambda candidate: abs(np.angle(np.exp(
+                          1j * (candidate - yaw)))))
+            R_goal = RotationMatrix.MakeZRotation(yaw)
     elif relation in ("beside", "left_of", "right_of", "in_front_of",
                       "behind", "toward"):
         directions = {"left_of": [0, 1, 0], "right_of": [0, -1, 0],
