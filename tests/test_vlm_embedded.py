@@ -441,3 +441,23 @@ def test_a_block_anywhere_in_its_bin_is_in_it():
     assert "in the red bin" in inside.reason
     outside = vlm.transition_verification(action, start, beside, target.rgb)
     assert not outside.success
+
+
+def test_the_tight_yellow_container_wants_the_block_seated():
+    """In the yellow slot (a tight fit) a block is in only flush with the
+    floor: one standing 12 mm proud (caught on the rim) is not, though its
+    bottom snaps to the floor's level."""
+    slot = ("slot_yellow", (0.55, 0.10, 0.0))
+    floor = 0.005 + S / 2
+    start = render([slot, on_table("block_yellow", 0.40, -0.12)])
+    seated = render([slot, ("block_yellow", (0.55, 0.10, floor))])
+    proud = render([slot, ("block_yellow", (0.55, 0.10, floor + 0.012))])
+    action = Action("Put the yellow block into the yellow bin.",
+                    "block_yellow", object="block_yellow",
+                    target="bin_yellow", relation="in")
+    vlm = EmbeddedVlm()
+    assert vlm.transition_verification(action, start, seated,
+                                       seated.rgb).success
+    caught = vlm.transition_verification(action, start, proud, seated.rgb)
+    assert not caught.success
+    assert "not seated" in caught.reason, caught.reason

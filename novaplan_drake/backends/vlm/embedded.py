@@ -96,9 +96,10 @@ from novaplan_drake.backends.vlm.rollout_analysis import (
     judge_rollout,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
+    BIN_FLOOR,
+    OBJECT_KIND,
     CameraModel,
     PerceptionConfig,
-    OBJECT_KIND,
     PerceptionError,
     SceneGraph,
     compare_masks,
@@ -166,6 +167,12 @@ class EmbeddedVlmConfig:
     # ... and the two masks overlap at least this much (intersection over
     # union).
     generic_min_overlap: float = 0.35
+    # The containers that are a tight fit (NovaPlan's yellow one, tasks.md
+    # section 2): a block in one is verified only seated, its bottom within
+    # this of the floor (m; depth noise is a few millimetres).
+    tight_bin_colours: list[str] = dc.field(
+        default_factory=lambda: ["yellow"])
+    tight_seated_m: float = 0.006
     # A drawer is opened (closed) when its front moved at least this toward
     # (away from) the camera (m); NovaFlow's drawer task wants 8 cm.
     slide_min_m: float = 0.06
@@ -186,6 +193,8 @@ class EmbeddedVlmConfig:
             (self.generic_success_tolerance_m > 0,
              f"generic_success_tolerance_m must be > 0, got "
              f"{self.generic_success_tolerance_m}"),
+            (self.tight_seated_m > 0, f"tight_seated_m must be > 0, got "
+                                      f"{self.tight_seated_m}"),
             (self.slide_min_m > 0, f"slide_min_m must be > 0, got "
                                    f"{self.slide_min_m}"),
             (0.0 <= self.generic_min_overlap <= 1.0,
@@ -639,6 +648,19 @@ class EmbeddedVlm:
                 and container.kind == "bin"
                 and after.support == action.target
                 and after.relation == "in"):
+            # How far the block stands proud of lying flush on the floor,
+            # from its measured top (its bottom is snapped to the floor).
+            seated = after.measured_top_z - after.size[2] - BIN_FLOOR
+            if container.colour in c.tight_bin_colours and \
+                    np.isfinite(seated) and seated > c.tight_seated_m:
+                # The tight container takes the block only flush with its
+                # floor; one caught on the rim leans in, higher.
+                return (False, FailureMode.MISALIGNMENT,
+                        f"the {name} is over the "
+                        f"{display_name(action.target)} but not seated: "
+                        f"its bottom is {1000 * seated:.0f} mm above the "
+                        f"floor (a tight fit wants at most "
+                        f"{1000 * c.tight_seated_m:.0f} mm): {where}")
             if disturbed:
                 others = ", ".join(f"the {display_name(o)} moved "
                                    f"{100 * d:.1f} cm" for o, d in disturbed)

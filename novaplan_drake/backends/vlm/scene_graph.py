@@ -525,6 +525,10 @@ class PerceivedObject:
     mask_area: int = 0
     fit_iou: float = 0.0
     from_depth: bool = False
+    # The top of its depth points (90th percentile, m) before the bottom is
+    # snapped to a support: how far a block stands proud (NaN without
+    # depth).
+    measured_top_z: float = math.nan
 
     @property
     def bottom_z(self) -> float:
@@ -941,7 +945,7 @@ def _block_inside_bin(candidate, bin_object, camera, depth, config):
         np.array([xy[0], xy[1], bottom + config.block_size / 2]), 0.0,
         _block_size(config), visible_fraction=float(inside.mean()),
         occluded_by=(bin_object.name,), pixel_centroid=tuple(uv),
-        mask_area=int(inside.sum()), from_depth=True)
+        mask_area=int(inside.sum()), from_depth=True, measured_top_z=top)
 
 
 def _support_levels(xy, objects, config, exclude=""):
@@ -1004,7 +1008,8 @@ def _fit_block_depth(candidate, context, objects, config):
         bottom = min(levels, key=lambda level: abs(level[0] - bottom))[0]
         fit = _fit_block_at(candidate, context, objects, bottom, config,
                             first.xy) or first
-    return _block_object(candidate, fit, bottom, config, from_depth=True)
+    return dc.replace(_block_object(candidate, fit, bottom, config,
+                                    from_depth=True), measured_top_z=top)
 
 
 def _block_object(candidate, fit, bottom, config, *, from_depth):
