@@ -461,3 +461,19 @@ def test_the_tight_yellow_container_wants_the_block_seated():
     caught = vlm.transition_verification(action, start, proud, seated.rgb)
     assert not caught.success
     assert "not seated" in caught.reason, caught.reason
+
+
+def test_sorting_is_not_complete_with_the_yellow_block_proud():
+    """Task completion applies the same rule as verification: the yellow
+    block caught 12 mm proud of the tight slot's floor is not sorted."""
+    slot = ("slot_yellow", (0.55, 0.10, 0.0))
+    floor = 0.005 + S / 2
+    goal = "Put each block into the container of the matching color."
+    vlm = EmbeddedVlm()
+    seated = render([slot, ("block_yellow", (0.55, 0.10, floor))])
+    proud = render([slot, ("block_yellow", (0.55, 0.10, floor + 0.012))])
+    assert vlm.task_complete(goal, seated).complete
+    assert not vlm.task_complete(goal, proud).complete
+    step = vlm.action_proposal(goal, proud, num_proposals=1).proposals[0]
+    assert (step.track_object, step.target) == ("block_yellow",
+                                                "bin_yellow")

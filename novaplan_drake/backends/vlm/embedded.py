@@ -113,6 +113,7 @@ from novaplan_drake.backends.vlm.task_state import (
     display_name,
     make_action,
     relation_shown,
+    seated,
     task_state,
 )
 from novaplan_drake.types import (
@@ -248,6 +249,12 @@ class EmbeddedVlm:
                 f"error_rate={self._config.error_rate})")
 
     @property
+    def _tight(self) -> tuple:
+        """The tight containers for task_state: (colours, tolerance)."""
+        return (tuple(self._config.tight_bin_colours),
+                self._config.tight_seated_m)
+
+    @property
     def config(self) -> EmbeddedVlmConfig:
         return dc.replace(self._config)
 
@@ -364,7 +371,8 @@ class EmbeddedVlm:
         rng, errs = self._begin(TASK_STRUCTURE)
         task = self._task(TASK_STRUCTURE, goal)
         scene = self._scene(TASK_STRUCTURE, observation, name="observation")
-        state = task_state(task, scene, history, self._config.drawers)
+        state = task_state(task, scene, history, self._config.drawers,
+                           self._tight)
         horizon = 0 if state.complete else max(1, state.remaining_steps)
         allowed = state.plan_in_advance
         if errs:
@@ -409,7 +417,7 @@ class EmbeddedVlm:
         # Inside a beam the image is imagined after planned_actions; those
         # count as done for exploration (drawers opened).
         state = task_state(task, scene, tuple(history) + tuple(
-            planned_actions), self._config.drawers)
+            planned_actions), self._config.drawers, self._tight)
         if state.complete:
             entries = [{"action": FINISH_ACTION_TEXT,
                         "track_object": FINISH_TRACK_OBJECT,
@@ -523,8 +531,9 @@ class EmbeddedVlm:
                             camera=now.camera, prior=now,
                             name="final image")
         drawers = self._config.drawers
-        state_now = task_state(task, now, (), drawers)
-        state_final = task_state(task, final, tuple(actions), drawers)
+        state_now = task_state(task, now, (), drawers, self._tight)
+        state_final = task_state(task, final, tuple(actions), drawers,
+                                 self._tight)
         steps = 0 if state_final.complete else max(
             1, state_final.remaining_steps)
         gained = state_now.remaining_steps - steps
@@ -650,15 +659,14 @@ class EmbeddedVlm:
                 and after.relation == "in"):
             # How far the block stands proud of lying flush on the floor,
             # from its measured top (its bottom is snapped to the floor).
-            seated = after.measured_top_z - after.size[2] - BIN_FLOOR
-            if container.colour in c.tight_bin_colours and \
-                    np.isfinite(seated) and seated > c.tight_seated_m:
+            proud = after.measured_top_z - after.size[2] - BIN_FLOOR
+            if not seated(after, self._tight):
                 # The tight container takes the block only flush with its
                 # floor; one caught on the rim leans in, higher.
                 return (False, FailureMode.MISALIGNMENT,
                         f"the {name} is over the "
                         f"{display_name(action.target)} but not seated: "
-                        f"its bottom is {1000 * seated:.0f} mm above the "
+                        f"its bottom is {1000 * proud:.0f} mm above the "
                         f"floor (a tight fit wants at most "
                         f"{1000 * c.tight_seated_m:.0f} mm): {where}")
             if disturbed:
@@ -980,7 +988,8 @@ class EmbeddedVlm:
         rng, errs = self._begin(TASK_COMPLETE)
         task = self._task(TASK_COMPLETE, goal)
         scene = self._scene(TASK_COMPLETE, observation, name="observation")
-        state = task_state(task, scene, history, self._config.drawers)
+        state = task_state(task, scene, history, self._config.drawers,
+                           self._tight)
         complete = state.complete
         if errs:
             complete = not complete

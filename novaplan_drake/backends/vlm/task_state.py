@@ -12,9 +12,10 @@ that are valid *now*, best first:
   first (to a free spot on the table beside the tower's base), topmost
   first. Blocks already in the prefix are never moved.
 - colour sorting: every block whose colour has a bin in view is done when
-  it rests in that bin; each pending block that nothing rests on is a valid
-  step (nearest its bin first); a block resting on a pending one is moved
-  first (into its own bin when it has one).
+  it rests in that bin (in a tight one, seated flush with its floor);
+  each pending block that nothing rests on is a valid step (nearest its
+  bin first); a block resting on a pending one is moved first (into its
+  own bin when it has one).
 - search: while the target is not in view, open the next drawer not yet
   opened (from the history); once it is seen, take it out and place it as
   asked ("the other drawer" is one not opened last).
@@ -46,6 +47,7 @@ from novaplan_drake.backends.vlm.instructions import (
     StackTask,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
+    BIN_FLOOR,
     OBJECT_KIND,
     SUPPORT_TABLE,
     SUPPORT_UNKNOWN,
@@ -378,12 +380,22 @@ def _stack_state(task: StackTask, scene: SceneGraph, history):
                         "that one is in place")
 
 
-def _sort_state(task: SortTask, scene: SceneGraph, history):
+def seated(obj, tight) -> bool:
+    """Whether a block in a container is flush with its floor, where the
+    container's colour is one of the tight ones: `tight` is (colours,
+    tolerance m) or None (no container is tight)."""
+    if tight is None or obj.colour not in tight[0]:
+        return True
+    proud = obj.measured_top_z - obj.size[2] - BIN_FLOOR
+    return not (np.isfinite(proud) and proud > tight[1])
+
+
+def _sort_state(task: SortTask, scene: SceneGraph, history, tight=None):
     bins = {scene.get(n).colour: n for n in scene.names("bin")}
     blocks = [n for n in scene.names("block")
               if scene.get(n).colour in bins]
     done = [b for b in blocks if scene.get(b).support == bins[
-        scene.get(b).colour]]
+        scene.get(b).colour] and seated(scene.get(b), tight)]
     todo = [b for b in blocks if b not in done]
     subtasks = tuple((f"{display_name(b)} into the "
                       f"{display_name(bins[scene.get(b).colour])}", b)
@@ -632,14 +644,15 @@ def _single_state(task: SingleActionTask, scene: SceneGraph, history):
 
 
 def task_state(task, scene: SceneGraph, history=(),
-               drawers=DEFAULT_DRAWERS) -> TaskState:
+               drawers=DEFAULT_DRAWERS, tight=None) -> TaskState:
     """The state of `task` in `scene` after `history` (see the module
-    docstring)."""
+    docstring). `tight` is (colours, tolerance m) of the containers that
+    are a tight fit: a block in one counts only seated (`seated`)."""
     history = tuple(history)
     if isinstance(task, StackTask):
         return _stack_state(task, scene, history)
     if isinstance(task, SortTask):
-        return _sort_state(task, scene, history)
+        return _sort_state(task, scene, history, tight)
     if isinstance(task, SearchTask):
         return _search_state(task, scene, history, tuple(drawers))
     if isinstance(task, AssemblyTask):
