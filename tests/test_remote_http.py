@@ -14,7 +14,10 @@ from novaplan_drake.backends.remote.http import HttpConfig, ServiceHttpClient
 
 
 def make_client(url, sleeps=None, **overrides):
-    settings = dict(connect_timeout_s=1.0, request_timeout_s=2.0,
+    # Generous timeouts: the fake service is local, but a loaded machine
+    # (benchmarks beside the suite) can delay its replies by seconds. The
+    # timeout test sets its own.
+    settings = dict(connect_timeout_s=10.0, request_timeout_s=20.0,
                     max_attempts=3, retry_backoff_s=0.01)
     settings.update(overrides)
     recorder = sleeps.append if sleeps is not None else (lambda s: None)
