@@ -477,3 +477,8 @@ def test_sorting_is_not_complete_with_the_yellow_block_proud():
     step = vlm.action_proposal(goal, proud, num_proposals=1).proposals[0]
     assert (step.track_object, step.target) == ("block_yellow",
                                                 "bin_yellow")
+
+
+def test_tight_bin_colours_must_be_palette_colours():
+    with pytest.raises(ValueError, match="tight_bin_colours"):
+        EmbeddedVlm(EmbeddedVlmConfig(tight_bin_colours=["teal"]))

@@ -33,7 +33,8 @@ with its pose in the target image, both from the same silhouette estimator
 (so their biases cancel), or, for a block put on a block, with the sub-goal
 centred on that block (an imagined target can be off itself): success within `success_tolerance_m` (1 cm) at
 the same support height, or for a block put into a bin, resting on that
-bin's floor anywhere between its walls; `misalignment` up to `misalignment_max_m`;
+bin's floor anywhere between its walls (in a tight one, seated flush);
+`misalignment` up to `misalignment_max_m`;
 `slippage` when it rests lower than the target shows (dropped, slipped
 off); `no_change` when it did not move from the start image (or
 `wrong_object` when something else did); `other` otherwise. Recovery reads
@@ -96,8 +97,8 @@ from novaplan_drake.backends.vlm.rollout_analysis import (
     judge_rollout,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
-    BIN_FLOOR,
     OBJECT_KIND,
+    PALETTE,
     CameraModel,
     PerceptionConfig,
     PerceptionError,
@@ -112,6 +113,7 @@ from novaplan_drake.backends.vlm.task_state import (
     action_sentence,
     display_name,
     make_action,
+    proud_of_floor,
     relation_shown,
     seated,
     task_state,
@@ -196,6 +198,9 @@ class EmbeddedVlmConfig:
              f"{self.generic_success_tolerance_m}"),
             (self.tight_seated_m > 0, f"tight_seated_m must be > 0, got "
                                       f"{self.tight_seated_m}"),
+            (set(self.tight_bin_colours) <= set(PALETTE),
+             f"tight_bin_colours must be palette colours {list(PALETTE)}, "
+             f"got {self.tight_bin_colours}"),
             (self.slide_min_m > 0, f"slide_min_m must be > 0, got "
                                    f"{self.slide_min_m}"),
             (0.0 <= self.generic_min_overlap <= 1.0,
@@ -287,11 +292,9 @@ class EmbeddedVlm:
         return perceive(rgb, camera or self._camera, None, prior=prior,
                         config=self._perception, named=self._named)
 
-    def _note_names(self, *names, drawers: bool = False) -> None:
-        """Adds NovaFlow's objects among `names` (with `drawers`, the
-        cabinet's drawers too) to those perceived."""
-        self._named.update(named_object_colours((n for n in names if n),
-                                                drawers=drawers))
+    def _note_names(self, *names) -> None:
+        """Adds NovaFlow's objects among `names` to those perceived."""
+        self._named.update(named_object_colours(n for n in names if n))
 
     def _scene(self, contract, image, *, camera=None, prior=None,
                name="image") -> SceneGraph:
@@ -657,24 +660,20 @@ class EmbeddedVlm:
                 and container.kind == "bin"
                 and after.support == action.target
                 and after.relation == "in"):
-            # How far the block stands proud of lying flush on the floor,
-            # from its measured top (its bottom is snapped to the floor).
-            proud = after.measured_top_z - after.size[2] - BIN_FLOOR
             if not seated(after, self._tight):
                 # The tight container takes the block only flush with its
                 # floor; one caught on the rim leans in, higher.
                 return (False, FailureMode.MISALIGNMENT,
                         f"the {name} is over the "
                         f"{display_name(action.target)} but not seated: "
-                        f"its bottom is {1000 * proud:.0f} mm above the "
+                        f"its bottom is {1000 * proud_of_floor(after):.0f} "
+                        f"mm above the "
                         f"floor (a tight fit wants at most "
                         f"{1000 * c.tight_seated_m:.0f} mm): {where}")
             if disturbed:
-                others = ", ".join(f"the {display_name(o)} moved "
-                                   f"{100 * d:.1f} cm" for o, d in disturbed)
                 return (False, FailureMode.OTHER,
                         f"the {name} is in the {display_name(action.target)}"
-                        f" ({where}) but {others}")
+                        f" ({where}) but {_moved_text(disturbed)}")
             return (True, FailureMode.NONE,
                     f"the {name} is in the {display_name(action.target)}: "
                     f"{where}")
@@ -692,10 +691,9 @@ class EmbeddedVlm:
                         f"the {name} is in place but turned "
                         f"{math.degrees(turned):.0f} degrees: {where}")
             if disturbed:
-                others = ", ".join(f"the {display_name(o)} moved "
-                                   f"{100 * d:.1f} cm" for o, d in disturbed)
                 return (False, FailureMode.OTHER,
-                        f"the {name} is in place ({where}) but {others}")
+                        f"the {name} is in place ({where}) but "
+                        f"{_moved_text(disturbed)}")
             return True, FailureMode.NONE, f"the {name} is {where}"
         if error <= c.misalignment_max_m:
             return (False, FailureMode.MISALIGNMENT,
@@ -1002,6 +1000,12 @@ class EmbeddedVlm:
             reason = "(emulated error) " + reason
         return self._reply(TASK_COMPLETE, {"task_complete": complete,
                                            "reason": reason})
+
+
+def _moved_text(disturbed) -> str:
+    """"the red block moved 2.1 cm, ..." for (name, metres) pairs."""
+    return ", ".join(f"the {display_name(o)} moved {100 * d:.1f} cm"
+                     for o, d in disturbed)
 
 
 def _distinct_actions(steps, count: int) -> list:

@@ -4,9 +4,9 @@ What the embedded reasoner knows beforehand is what a person told a real
 vision-language model in its prompt: the task's object catalogue (2-inch
 cubes `block_<colour>` and open sorting bins `bin_<colour>`, see
 models/author_models.py; the nouns of NovaFlow's objects and the look of
-the plant and of the cabinet's drawer fronts) and its colour palette. What it reads is the image:
-an `Observation` (rgb, depth, intrinsics, X_WC) or a bare RGB array (a
-video frame) seen by a known camera. It never reads simulator state, labels
+the plant and of the cabinet's drawer fronts) and its colour palette.
+What it reads is the image: an `Observation` (rgb, depth, intrinsics,
+X_WC) or a bare RGB array (a video frame) seen by a known camera. It never reads simulator state, labels
 or any hidden channel of a generated video (shared/DESIGN.md section 5).
 
 Perception, per image:
@@ -964,10 +964,15 @@ def _support_levels(xy, objects, config, exclude=""):
     return levels
 
 
+def _local_xy(obj, xy) -> tuple:
+    """A world point's (x, y) in an object's frame (its centre and yaw)."""
+    c, s = math.cos(obj.yaw), math.sin(obj.yaw)
+    d = np.asarray(xy) - obj.xy
+    return c * d[0] + s * d[1], -s * d[0] + c * d[1]
+
+
 def _inside_bin(xy, bin_object, margin: float = 0.0) -> bool:
-    c, s = math.cos(bin_object.yaw), math.sin(bin_object.yaw)
-    d = np.asarray(xy) - bin_object.xy
-    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    x, y = _local_xy(bin_object, xy)
     half = bin_object.size[0] / 2 - BIN_WALL + margin
     return abs(x) < half and abs(y) < half
 
@@ -1158,9 +1163,7 @@ def _over(xy, supporter: str, objects: dict, config) -> bool:
         return False
     if other.kind == "bin":
         return _inside_bin(xy, other)
-    c, s = math.cos(other.yaw), math.sin(other.yaw)
-    d = np.asarray(xy) - other.xy
-    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    x, y = _local_xy(other, xy)
     half = other.size[0] / 2 * config.over_fraction
     return abs(x) < half and abs(y) < half
 
@@ -1288,9 +1291,7 @@ def _named_object(name, colours, masks, camera, depth, use_depth,
 
 
 def _footprint_contains(obj, xy, margin: float = 0.0) -> bool:
-    c, s = math.cos(obj.yaw), math.sin(obj.yaw)
-    d = np.asarray(xy) - obj.xy
-    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    x, y = _local_xy(obj, xy)
     return (abs(x) <= obj.size[0] / 2 + margin
             and abs(y) <= obj.size[1] / 2 + margin)
 

@@ -380,13 +380,20 @@ def _stack_state(task: StackTask, scene: SceneGraph, history):
                         "that one is in place")
 
 
+def proud_of_floor(obj) -> float:
+    """How far a block in a container stands above lying flush on its
+    floor, from its measured top (its bottom is snapped to the floor);
+    NaN without depth."""
+    return obj.measured_top_z - obj.size[2] - BIN_FLOOR
+
+
 def seated(obj, tight) -> bool:
     """Whether a block in a container is flush with its floor, where the
     container's colour is one of the tight ones: `tight` is (colours,
     tolerance m) or None (no container is tight)."""
     if tight is None or obj.colour not in tight[0]:
         return True
-    proud = obj.measured_top_z - obj.size[2] - BIN_FLOOR
+    proud = proud_of_floor(obj)
     return not (np.isfinite(proud) and proud > tight[1])
 
 
@@ -599,7 +606,7 @@ def relation_shown(action, obj, scene: SceneGraph) -> bool | None:
 def _single_done(action, obj, scene: SceneGraph, history) -> bool:
     target = scene.get(action.target) if action.target else None
     if action.verb == "hang":
-        return obj is not None and _hangs_on(obj, target)
+        return obj is not None and relation_shown(action, obj, scene)
     if action.verb in ("pour", "open", "close"):
         # No single image shows a pour, nor how far a drawer runs on its
         # slide without a model of the cabinet: done once executed (the
