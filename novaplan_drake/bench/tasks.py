@@ -860,6 +860,11 @@ def add_bench_tasks_arguments(parser: argparse.ArgumentParser):
                         help="print the run's summary as one JSON line")
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that the same clean-up
+    (stopping the workers) runs."""
+
+
 def run_bench_tasks_command(args) -> int:
     """`novaplan bench tasks`; 0 when the grid is complete, 1 if episodes
     were lost (rerun to resume them), 2 on bad arguments, 130 or 143 when
@@ -867,7 +872,7 @@ def run_bench_tasks_command(args) -> int:
     import signal
 
     def terminated(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise _Terminated(f"signal {signum}")
 
     previous = None
     if threading.current_thread() is threading.main_thread():
@@ -893,7 +898,7 @@ def run_bench_tasks_command(args) -> int:
         print(f"\nnovaplan: interrupted; the finished episodes are in "
               f"{args.out}; rerun with the same --out to resume",
               file=sys.stderr)
-        return 143 if str(interruption).startswith("signal") else 130
+        return 143 if isinstance(interruption, _Terminated) else 130
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
