@@ -227,6 +227,10 @@ class FlowGroundingConfig:
     reanchor_window_px: int = 21
     reanchor_pyramid_levels: int = 2
     reanchor_forward_backward_px: float = 0.5
+    # ... except in the first pass, when the strict bound leaves too few
+    # points to fit: then this one moves the estimate (the support is
+    # still counted at the strict bound, in the passes after it).
+    reanchor_first_pass_forward_backward_px: float = 2.0
     # Extra frame-0 points on a grid over the eroded mask (pixels between
     # them; 0 uses the query points only): a block 40 px wide has only a
     # score of corners to track, too few to register it under a hand.
@@ -242,6 +246,13 @@ class FlowGroundingConfig:
     # flow's fit.
     reanchor_min_support: float = 0.5
     reanchor_required: bool = True
+    # A frame that cannot be registered but shows the object as it was in
+    # the last registered frame (masks overlapping by this IoU, median
+    # depth change on the overlap at most this) keeps that frame's motion
+    # ("static"; 0 turns it off). Against the last registered frame, not
+    # the previous one, so that a slow motion cannot creep through.
+    reanchor_static_min_iou: float = 0.95
+    reanchor_static_max_depth_change_m: float = 0.002
     # Occlusion gaps (a hand over the object while it places it): a frame
     # after a run of unregistered frames is re-acquired from the last
     # registered motion (held, and moved so the object's points fall on
@@ -295,8 +306,19 @@ class FlowGroundingConfig:
     # where occluded): the hand flow's poses are smoothed over time by a
     # Gaussian of this many frames (0: not at all).
     hand_smoothing_sigma_frames: float = 2.0
+    # Where no fingertip touches the object at the interval's onset, the
+    # touch is looked for in up to this many frames after it (a hand that
+    # covers the object on its way moves the 2D tracks before it touches).
+    hand_contact_search_frames: int = 10
 
     # --- grasp selection
+    # An object seen only from the top (a flat horizontal patch at most
+    # top_only_max_height_m high) is extruded this far down (or to its
+    # support) before grasps are proposed on it; 0 turns it off.
+    top_only_extrusion_m: float = 0.03
+    top_only_max_height_m: float = 0.012
+    # ... in steps of this (the grasp proposer's voxel).
+    top_only_step_m: float = 0.003
     max_grasp_candidates: int = 20
     # The pre-grasp pose is this far back along the approach axis, m.
     approach_distance_m: float = 0.08
@@ -412,13 +434,19 @@ class FlowGroundingConfig:
         for name in ("reanchor_gap_min_seen",
                      "reanchor_gap_min_area_fraction",
                      "reanchor_tail_min_valid_fraction",
-                     "reanchor_tail_max_area_fraction"):
+                     "reanchor_tail_max_area_fraction",
+                     "reanchor_static_min_iou"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be in "
                                  f"[0, 1], got {getattr(self, name)}")
         for name in ("reanchor_gap_mask_margin_px", "reanchor_grid_stride_px",
                      "reanchor_grid_max_points", "carry_exclusion_m",
-                     "reanchor_tail_max_speed_m_per_frame"):
+                     "reanchor_tail_max_speed_m_per_frame",
+                     "reanchor_static_max_depth_change_m",
+                     "hand_contact_search_frames",
+                     "top_only_extrusion_m", "top_only_max_height_m",
+                     "top_only_step_m",
+                     "reanchor_first_pass_forward_backward_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
@@ -863,10 +891,13 @@ class ReanchoredMotions:
 
     `methods[t]` is "identity" (frame 0), "reanchored" (the flow's fit,
     re-registered), "recovered" (the flow had no fit; re-registered from
-    the previous frame), "unconfirmed" (the registration failed: with
-    reanchor_required the frame is invalid) or "failed" (neither).
-    `support[t]` is the share of the frame-0 points expected in view that
-    the registration confirmed.
+    the previous frame), "static" (not registered, but the object's mask
+    and depth are those of the last registered frame: its motion is kept),
+    "interpolated" (bridged across an occlusion gap), "held" (vanished at
+    the end, held where last registered), "unconfirmed" (the registration
+    failed: with reanchor_required the frame is invalid) or "failed"
+    (neither). `support[t]` is the share of the frame-0 points expected in
+    view that the registration confirmed.
     """
 
     motions: np.ndarray  # T x 4 x 4
@@ -976,19 +1007,31 @@ class _FrameRegistration:
             back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
                 image_t, image_warped, found, start.copy(), **self.lk)
             found = found.reshape(-1, 2).astype(np.float64)
-            good = (ok.reshape(-1).astype(bool)
-                    & ok_back.reshape(-1).astype(bool)
-                    & (np.linalg.norm(back.reshape(-1, 2)
-                                      - start.reshape(-1, 2), axis=1)
-                       <= config.reanchor_forward_backward_px))
-            pixels_found = found[good] + [c0, r0]
-            p_Ct_found = lift_pixels(pixels_found,
-                                     cropped_t.sample(pixels_found),
-                                     intrinsics)
-            fit = _robust_kabsch(
-                self.points[chosen[good]], p_Ct_found, X_estimate,
-                config.reanchor_inlier_threshold_m,
-                config.min_visible_points)
+            converged = (ok.reshape(-1).astype(bool)
+                         & ok_back.reshape(-1).astype(bool))
+            round_trip = np.linalg.norm(back.reshape(-1, 2)
+                                        - start.reshape(-1, 2), axis=1)
+            bounds = [config.reanchor_forward_backward_px]
+            loose = config.reanchor_first_pass_forward_backward_px
+            if iteration == 0 and loose > bounds[0]:
+                # A start a few pixels off warps frame 0 slightly wrong,
+                # and few offsets then survive the strict round trip; the
+                # looser bound only moves the estimate, the next pass
+                # judges it at the strict one.
+                bounds.append(loose)
+            fit = None
+            for bound in bounds:
+                good = converged & (round_trip <= bound)
+                pixels_found = found[good] + [c0, r0]
+                p_Ct_found = lift_pixels(pixels_found,
+                                         cropped_t.sample(pixels_found),
+                                         intrinsics)
+                fit = _robust_kabsch(
+                    self.points[chosen[good]], p_Ct_found, X_estimate,
+                    config.reanchor_inlier_threshold_m,
+                    config.min_visible_points)
+                if fit is not None:
+                    break
             if fit is None:
                 break
             X_fit, inliers, rms = fit
@@ -1113,6 +1156,15 @@ def reanchor_object_motions(
             refined_valid[frame] = True
             methods.append("flow")
             last_registered = frame
+        elif refined_valid[frame - 1] and _unchanged_in_view(
+                object_depth, masks, last_registered, frame, config):
+            # The same mask and depth as where it was last registered: it
+            # has not moved (appearance registration of a small object is
+            # fragile to the video's per-frame noise; what it sees is not).
+            refined[frame] = refined[last_registered]
+            refined_valid[frame] = True
+            support[frame] = support[last_registered]
+            methods.append("static")
         else:
             refined[frame] = motions[frame] if valid[frame] else (
                 refined[frame - 1])
@@ -1122,6 +1174,28 @@ def reanchor_object_motions(
     _hold_vanished_tail(refined, refined_valid, methods, config, masks)
     return ReanchoredMotions(refined, refined_valid, num_points, support,
                              residuals, tuple(methods))
+
+
+def _unchanged_in_view(object_depth: np.ndarray, masks: np.ndarray,
+                       reference: int, frame: int,
+                       config: FlowGroundingConfig) -> bool:
+    """Whether the object's mask in `frame` overlaps the one in
+    `reference` by at least reanchor_static_min_iou and its depth on the
+    overlap differs by at most reanchor_static_max_depth_change_m (median):
+    then it has not moved between them, to about a pixel and a few mm."""
+    if config.reanchor_static_min_iou <= 0:
+        return False
+    a, b = masks[reference], masks[frame]
+    union = np.count_nonzero(a | b)
+    both = a & b
+    if union == 0 or np.count_nonzero(both) < config.min_visible_points:
+        return False
+    if np.count_nonzero(both) / union < config.reanchor_static_min_iou:
+        return False
+    change = np.abs(object_depth[frame][both] - object_depth[reference][both])
+    change = change[np.isfinite(change)]
+    return bool(change.size >= config.min_visible_points and float(
+        np.median(change)) <= config.reanchor_static_max_depth_change_m)
 
 
 def _object_surface(object_depth_t: np.ndarray, mask_t: np.ndarray,
@@ -1225,9 +1299,9 @@ def _bridge_gaps(motions: np.ndarray, valid: np.ndarray, methods: list,
     `reanchor_gap_max_rotation_deg` and moved at most
     `reanchor_gap_max_speed_m_per_frame` per frame, and in each of whose
     frames the object's mask is where the interpolation puts it and keeps
-    most of its area (see the config), becomes valid and "interpolated". A flip, a jump or an object
-    that vanishes (through its support) is not bridged: its frames stay
-    invalid for the switching rule.
+    most of its area (see the config), becomes valid and "interpolated". A
+    flip, a jump or an object that vanishes (through its support) is not
+    bridged: its frames stay invalid for the switching rule.
     """
     if config.reanchor_max_gap_frames <= 0:
         return
@@ -1398,6 +1472,55 @@ def count_points_in_gripper(points_E: np.ndarray, opening: float,
                & (z < -config.palm_behind_tcp_m)
                & (z >= -config.palm_behind_tcp_m - config.wrist_clearance_m))
     return int(np.count_nonzero(in_fingers | in_palm))
+
+
+def complete_top_only_cloud(object_points_W: np.ndarray,
+                            scene_points_W: np.ndarray,
+                            config: FlowGroundingConfig):
+    """(points, what was done) for an object the camera sees only the
+    top of.
+
+    A block low in an open drawer shows the camera its top face alone (the
+    drawer's front hides its sides): a flat horizontal patch, on which no
+    two points face each other and every surface normal points up, so no
+    grasp can be proposed. An object resting on a support fills the space
+    under its visible top (or that space is hidden from the camera), so
+    such a patch is extruded straight down, by top_only_extrusion_m or to
+    the support if that is nearer, in steps of top_only_step_m: its
+    sides then stand where the fingers will meet them. A patch counts as
+    flat when its height (1st-99th percentile) is at most
+    top_only_max_height_m and at most a third of its smaller horizontal
+    extent. Anything else is returned as it is, with "" for what was done.
+    """
+    points = np.asarray(object_points_W, dtype=np.float64)
+    if config.top_only_extrusion_m <= 0 or points.shape[0] < 20:
+        return points, ""
+    low, high = np.percentile(points, [1.0, 99.0], axis=0)
+    height = float(high[2] - low[2])
+    horizontal = points[:, :2] - points[:, :2].mean(axis=0)
+    # The patch's extents along its own principal axes (a yawed block).
+    _, _, axes = np.linalg.svd(horizontal, full_matrices=False)
+    along = horizontal @ axes.T
+    spans = np.percentile(along, 99.0, axis=0) - np.percentile(
+        along, 1.0, axis=0)
+    if height > config.top_only_max_height_m or height > min(spans) / 3.0:
+        return points, ""
+    top = float(low[2])
+    depth = config.top_only_extrusion_m
+    support = estimate_support_height(points, scene_points_W)
+    if support < top - config.top_only_step_m:
+        # (Without a support in view the estimate is the patch itself:
+        # then only the extrusion's own bound applies.)
+        depth = min(depth, top - support - 0.002)
+    if depth <= config.top_only_step_m:
+        return points, ""
+    steps = np.arange(1, int(depth / config.top_only_step_m) + 1)
+    below = points[np.newaxis] - np.outer(
+        steps * config.top_only_step_m, [0.0, 0.0, 1.0])[:, np.newaxis]
+    return np.vstack([points, below.reshape(-1, 3)]), (
+        f"seen from the top only (a patch {height * 1000:.0f} mm high, "
+        f"{spans[0] * 1000:.0f} x {spans[1] * 1000:.0f} mm): extruded "
+        f"{depth * 1000:.0f} mm down")
 
 
 def estimate_support_height(object_points_W: np.ndarray,
@@ -2070,7 +2193,9 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
         epsilon=config.hand_epsilon,
         projection_radius_px=config.hand_projection_radius_px,
         scale_bounds=(config.hand_scale_min, config.hand_scale_max),
-        max_outside_fraction=config.hand_max_outside_fraction)
+        max_outside_fraction=config.hand_max_outside_fraction,
+        contact_search_frames=(0 if non_prehensile
+                               else config.hand_contact_search_frames))
     quality["hand_scale_source"] = "contact"
     if (result.valid and metric_depth is not None
             and _contact_fingertip_hidden(result, track, masks)):
@@ -2363,8 +2488,12 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
     scene_points_W = observation_scene_cloud(
         observation, X_WO0.translation(), path_span + 0.3,
         config.scene_voxel_m)
+    grasp_points_W, completed = complete_top_only_cloud(
+        object_points_W, scene_points_W, config)
+    if completed:
+        quality["object_cloud_completion"] = completed
     grasp = select_grasp(
-        object_points_W, scene_points_W, X_WO_path, proposer, config,
+        grasp_points_W, scene_points_W, X_WO_path, proposer, config,
         arm_model, result.seconds,
         carry_sweep=reference.action.verb in config.carry_sweep_verbs)
     _timed(result.seconds, "grasp", clock)

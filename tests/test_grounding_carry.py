@@ -223,3 +223,135 @@ def test_the_tail_hold_can_be_turned_off():
     _hold_vanished_tail(motions, valid, methods, dataclasses.replace(
         CONFIG, reanchor_tail_min_valid_fraction=0.0), masks)
     assert not valid[14:].any()
+
+
+# ---------------------------------------------------------------------------
+# A frame that cannot be registered but shows the object unchanged keeps
+# the last registered motion ("static"); one that shows it moved does not.
+
+from novaplan_drake.flow_grounding import (  # noqa: E402
+    _unchanged_in_view, reanchor_object_motions)
+from novaplan_drake.grounding.depth import lift_pixels  # noqa: E402
+from novaplan_drake.types import CameraIntrinsics  # noqa: E402
+
+STATIC_INTRINSICS = CameraIntrinsics(80, 60, 100.0, 100.0, 39.5, 29.5)
+
+
+def _static_case(T=8, depth_step_from=None, depth_step=0.0):
+    masks = np.zeros((T, 60, 80), dtype=bool)
+    masks[:, 20:40, 30:50] = True
+    depth = np.full((T, 60, 80), np.nan, dtype=np.float32)
+    depth[:, 20:40, 30:50] = 0.7
+    if depth_step_from is not None:
+        depth[depth_step_from:, 20:40, 30:50] += depth_step
+    generator = np.random.default_rng(3)
+    texture = generator.uniform(0, 255, (60, 80)).astype(np.uint8)
+    # Every later frame is flat grey: Lucas-Kanade has no gradient to
+    # follow, so nothing can be registered against frame 0's appearance
+    # (as where a small object's texture is lost in a video's grain).
+    grays = [texture] + [np.full((60, 80), 128, np.uint8)
+                         for _ in range(T - 1)]
+    rows, columns = np.mgrid[22:38:3, 32:48:3]
+    pixels = np.stack([columns.ravel(), rows.ravel()], 1).astype(float)
+    p_C0 = lift_pixels(pixels, np.full(len(pixels), 0.7), STATIC_INTRINSICS)
+    motions = np.tile(np.eye(4), (T, 1, 1))
+    return grays, depth, masks, p_C0, motions
+
+
+def test_unchanged_in_view_compares_mask_and_depth():
+    _, depth, masks, _, _ = _static_case(depth_step_from=2,
+                                         depth_step=0.005)
+    assert _unchanged_in_view(depth, masks, 0, 1, CONFIG)
+    assert not _unchanged_in_view(depth, masks, 0, 2, CONFIG), (
+        "5 mm nearer is a motion")
+    shifted = masks.copy()
+    shifted[1] = np.roll(masks[1], 3, axis=1)  # IoU 0.74
+    assert not _unchanged_in_view(depth, shifted, 0, 1, CONFIG)
+    import dataclasses
+    assert not _unchanged_in_view(depth, masks, 0, 1, dataclasses.replace(
+        CONFIG, reanchor_static_min_iou=0.0))
+
+
+def test_unregistered_frames_showing_the_object_unchanged_are_static():
+    grays, depth, masks, p_C0, motions = _static_case()
+    result = reanchor_object_motions(
+        grays, depth, masks, STATIC_INTRINSICS, p_C0, motions,
+        np.ones(len(grays), bool), CONFIG)
+    assert result.methods[1:] == ("static",) * (len(grays) - 1)
+    assert result.valid.all()
+    np.testing.assert_array_equal(result.motions, motions)
+
+
+def test_unregistered_frames_showing_it_moved_stay_invalid():
+    grays, depth, masks, p_C0, motions = _static_case(depth_step_from=4,
+                                                      depth_step=0.01)
+    result = reanchor_object_motions(
+        grays, depth, masks, STATIC_INTRINSICS, p_C0, motions,
+        np.ones(len(grays), bool), CONFIG)
+    assert result.methods[1:4] == ("static",) * 3
+    assert set(result.methods[4:]) == {"unconfirmed"}
+    assert not result.valid[4:].any()
+
+
+# ---------------------------------------------------------------------------
+# An object seen from its top alone (a block low in an open drawer) is
+# extruded down before grasps are proposed on it.
+
+from novaplan_drake.flow_grounding import complete_top_only_cloud  # noqa
+from novaplan_drake.backends.embedded.grasp_proposer import (  # noqa: E402
+    AntipodalGraspProposer)
+
+
+def _top_patch(z=0.068, yaw_deg=10.0):
+    R = RotationMatrix.MakeZRotation(np.radians(yaw_deg)).matrix()
+    u, v = np.meshgrid(np.arange(-0.024, 0.0241, 0.003),
+                       np.arange(-0.024, 0.0241, 0.003))
+    patch = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], 1) @ R.T
+    noise = np.random.default_rng(0).normal(0.0, 0.001, patch.shape)
+    return patch + [0.56, -0.08, z] + noise * [0, 0, 1]
+
+
+def test_a_top_only_patch_is_extruded_down_and_can_be_grasped():
+    patch = _top_patch()
+    completed, what = complete_top_only_cloud(patch, np.zeros((0, 3)),
+                                              CONFIG)
+    assert "seen from the top only" in what and "extruded 30 mm" in what
+    assert completed.shape[0] > patch.shape[0]
+    assert completed[:, 2].min() == pytest.approx(patch[:, 2].min() - 0.030,
+                                                  abs=0.004)
+    candidates = AntipodalGraspProposer().propose_grasps(completed)
+    assert candidates
+    # The best closes across the block's sides (horizontally), 5 cm wide.
+    best = candidates[0]
+    assert abs(best.X_OG.rotation().matrix()[2, 1]) < 0.2
+    assert best.opening == pytest.approx(0.048, abs=0.006)
+
+
+def test_the_extrusion_stops_at_the_support():
+    patch = _top_patch(z=0.030)
+    floor = np.stack(np.meshgrid(np.arange(0.40, 0.72, 0.01),
+                                 np.arange(-0.24, 0.08, 0.01)), -1).reshape(
+        -1, 2)
+    floor = np.column_stack([floor, np.full(len(floor), 0.012)])
+    completed, what = complete_top_only_cloud(patch, floor, CONFIG)
+    # Down to 2 mm above the floor (the patch's lowest point is 28 mm up).
+    assert "extruded 14 mm" in what
+    assert completed[:, 2].min() >= 0.012
+
+
+def test_an_object_seen_from_the_side_is_left_as_it_is():
+    patch = _top_patch()
+    front = np.stack(np.meshgrid(np.arange(-0.024, 0.025, 0.003),
+                                 np.arange(0.0, 0.05, 0.003)), -1).reshape(
+        -1, 2)
+    front = np.column_stack([np.full(len(front), 0.585), front[:, 0] - 0.08,
+                             0.018 + front[:, 1]])
+    cloud = np.vstack([patch, front])
+    completed, what = complete_top_only_cloud(cloud, np.zeros((0, 3)),
+                                              CONFIG)
+    assert what == "" and completed.shape == cloud.shape
+    import dataclasses
+    off, what = complete_top_only_cloud(patch, np.zeros((0, 3)),
+                                        dataclasses.replace(
+                                            CONFIG, top_only_extrusion_m=0))
+    assert what == "" and off.shape == patch.shape

@@ -271,6 +271,33 @@ def test_no_fingertip_near_the_object_rejects_the_track():
     assert "index: 39.0 px from the object mask" in result.rejection_reason
 
 
+def test_the_touch_is_looked_for_after_an_early_onset():
+    """A hand that reaches the object 3 frames after the interval's onset
+    (its tracks were dragged by the approaching hand) is anchored where it
+    touches, when asked to search; not otherwise."""
+    scene = _make_scene()
+    pixels = scene.hand_track.keypoints_px.copy()
+    pixels[:4, :, 1] -= 35.0  # frames 0-3: still on its way, above
+    track = dc.replace(scene.hand_track, keypoints_px=pixels)
+    without = hand_flow_poses(track, scene.masks, scene.depths, INTRINSICS,
+                              interval=(1, 10))
+    assert not without.valid
+    assert "at onset frame 1: " in without.rejection_reason
+    searched = hand_flow_poses(track, scene.masks, scene.depths, INTRINSICS,
+                               interval=(1, 10), contact_search_frames=5)
+    assert searched.valid, searched.rejection_reason
+    assert searched.frame_indices[0] == 4
+    too_short = hand_flow_poses(track, scene.masks, scene.depths,
+                                INTRINSICS, interval=(1, 10),
+                                contact_search_frames=2)
+    assert not too_short.valid
+    assert ("at onset frame 1 (nor in the next frames to 3)"
+            in too_short.rejection_reason)
+    with pytest.raises(GroundingError, match="contact_search_frames"):
+        calibrate_hand_scale(track, scene.masks, scene.depths, INTRINSICS,
+                             1, 10, contact_search_frames=-1)
+
+
 def test_onset_only_contact_is_rejected():
     """A fingertip that leaves the object right after onset is rejected."""
     scene = _make_scene()

@@ -475,8 +475,8 @@ def calibrate_hand_scale(
         selection_rule: str = "nearest",
         projection_radius_px: float = DEFAULT_PROJECTION_RADIUS_PX,
         scale_bounds=DEFAULT_SCALE_BOUNDS,
-        release_delta_m: float = RELEASE_DELTA_M["grasp"]
-        ) -> HandScaleCalibration:
+        release_delta_m: float = RELEASE_DELTA_M["grasp"],
+        contact_search_frames: int = 0) -> HandScaleCalibration:
     """Dual-anchor scale and offset of a relative-scale hand track.
 
     metric_depths: the calibrated depth of the generated video, T x H x W
@@ -488,7 +488,16 @@ def calibrate_hand_scale(
     or before `end_frame`, searched backwards to the first frame after the
     onset when it is not in contact there (the object may stay displaced
     after the hand has let go). Either anchor missing rejects the track.
+
+    Without a prompted pixel, where no fingertip touches the object at
+    that first frame, the onset anchor is looked for in the next
+    `contact_search_frames` hand frames (before the end): a hand that
+    covers the object on its way drags the 2D tracks, whose onset then
+    comes before the touch.
     """
+    if contact_search_frames < 0:
+        raise GroundingError(f"contact_search_frames must be >= 0, got "
+                             f"{contact_search_frames}")
     keypoints, pixels, valid, masks, depths = _hand_inputs(
         hand_track, object_masks, metric_depths, intrinsics)
     num_frames = keypoints.shape[0]
@@ -521,21 +530,34 @@ def calibrate_hand_scale(
                 False, f"no valid prompted contact at onset frame {onset}: "
                        f"{why}", onset_frame=onset)
     else:
-        candidates = fingertip_contact_candidates(
-            keypoints[onset], pixels[onset], _frame_image(masks, onset),
-            _frame_image(depths, onset), intrinsics, frame=onset,
-            fingers=(HAND_FINGERS if contact_finger is None
-                     else (canonical_finger(contact_finger),)),
-            projection_radius_px=projection_radius_px,
-            scale_bounds=scale_bounds)
-        contact = select_contact_fingertip(
-            candidates, requested_finger=contact_finger,
-            selection_rule=selection_rule)
+        first_onset, first_description = onset, None
+        searched = after_onset[(after_onset < end_frame)
+                               & (after_onset <= onset
+                                  + contact_search_frames)]
+        for frame in (searched if searched.size else after_onset[:1]):
+            candidates = fingertip_contact_candidates(
+                keypoints[frame], pixels[frame], _frame_image(masks, frame),
+                _frame_image(depths, frame), intrinsics, frame=int(frame),
+                fingers=(HAND_FINGERS if contact_finger is None
+                         else (canonical_finger(contact_finger),)),
+                projection_radius_px=projection_radius_px,
+                scale_bounds=scale_bounds)
+            contact = select_contact_fingertip(
+                candidates, requested_finger=contact_finger,
+                selection_rule=selection_rule)
+            if first_description is None:
+                first_description = candidates.describe()
+            if contact is not None:
+                onset = int(frame)
+                break
         if contact is None:
+            searched_text = (f" (nor in the next frames to "
+                             f"{int(searched[-1])})"
+                             if searched.size > 1 else "")
             return HandScaleCalibration(
                 False, f"no valid contact fingertip/scale at onset frame "
-                       f"{onset}: {candidates.describe()}",
-                onset_frame=onset)
+                       f"{first_onset}{searched_text}: {first_description}",
+                onset_frame=first_onset)
     finger, scale, onset_offset = contact.finger, contact.scale, contact.offset
     tips = keypoints[:, fingertip_index(finger)]
     baseline_tips = scale * tips + onset_offset
@@ -750,7 +772,8 @@ def hand_flow_poses(
         release_delta_m: float | None = None,
         max_outside_fraction: float = DEFAULT_MAX_OUTSIDE_FRACTION,
         critical_margin_frames: int = 2, penetration_depth: float = 0.002,
-        max_snap_distance: float = 0.03) -> HandFlowResult:
+        max_snap_distance: float = 0.03,
+        contact_search_frames: int = 0) -> HandFlowResult:
     """Hand flow: metric hand-frame poses over the interaction interval.
 
     mode "grasp" or "non_prehensile" (the latter sets release_delta_m to
@@ -761,7 +784,8 @@ def hand_flow_poses(
     where a hand was detected and the palm frame is defined. Rejections
     (a result, not an exception): no contact onset, no valid fingertip or
     scale at either anchor, too much of the hand out of view in a critical
-    frame, fewer than two poses.
+    frame, fewer than two poses. `contact_search_frames`: see
+    calibrate_hand_scale.
     """
     if mode not in RELEASE_DELTA_M:
         raise GroundingError(
@@ -792,7 +816,8 @@ def hand_flow_poses(
         contact_finger=contact_finger, contact_pixel=contact_pixel,
         selection_rule=selection_rule,
         projection_radius_px=projection_radius_px, scale_bounds=scale_bounds,
-        release_delta_m=release_delta_m)
+        release_delta_m=release_delta_m,
+        contact_search_frames=contact_search_frames)
     quality.update(calibration.summary())
     if not calibration.valid:
         return HandFlowResult.rejected(
