@@ -36,7 +36,11 @@ The pipeline, stage by stage (each a plain function below):
    of the frame-0 points expected in view agree): an object that jumps
    between frames (an implausible flip) cannot be registered, while a
    hand covering part of it only takes points out of view; frames the
-   tracks lost under a hand can be recovered the same way.
+   tracks lost under a hand can be recovered the same way. A frame that
+   cannot be registered but shows the object's mask and depth as they
+   were in the last registered frame keeps that frame's motion
+   ("static": the registration of a small object is fragile to the
+   video's per-frame grain, an unchanged view is not).
 4. Switching (grounding/switching.py): hand flow when the object flow is
    invalid or an adjacent-frame rotation exceeds theta_max (45 degrees);
    OBJECT_FLOW_ONLY (NovaFlow) never switches; NON_PREHENSILE always uses
@@ -44,8 +48,11 @@ The pipeline, stage by stage (each a plain function below):
 5. Hand flow (grounding/hand.py): the hand estimator's keypoints; the
    interaction interval from the object's motion in the 2D tracks
    (NovaPlan's motion onset, interop 7.3; the object-mask change where
-   there are no tracks); the contact fingertip (NovaPlan's largest-scale
-   rule) and its scale by the dual-anchor calibration, with the surface
+   there are no tracks; a hand that covers the object on its way drags
+   those tracks early, so the touch is looked for up to
+   `hand_contact_search_frames` after the onset); the contact fingertip
+   (NovaPlan's largest-scale rule) and its scale by the dual-anchor
+   calibration, with the surface
    moved a finger radius towards the camera (the keypoints are the
    fingers' centres); where the object hides the contact fingertip (a
    push from the far side), the fingertip is scaled by the hand's own
@@ -55,7 +62,9 @@ The pipeline, stage by stage (each a plain function below):
 6. Grasp selection on the REAL frame: the track object's points in the
    observation's depth (its pixels are the video's frame-0 mask, since the
    video starts from that frame) go to the grasp proposer with the scene
-   cloud; each candidate, best first, is checked along the whole object
+   cloud (an object seen from its top alone, a block low in an open
+   drawer, is first extruded down towards its support:
+   `complete_top_only_cloud`); each candidate, best first, is checked along the whole object
    path (see `check_grasp_along_path`): approach tilt, clearance above the
    support, the arm's reach, inverse kinematics with the arm's model when
    one is given, and the gripper's boxes against the scene cloud. Hand
