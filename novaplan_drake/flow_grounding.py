@@ -459,6 +459,14 @@ class FlowGroundingConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
+        verbs = self.carry_sweep_verbs
+        if isinstance(verbs, str) or not all(
+                isinstance(verb, str) and verb.strip() for verb in verbs):
+            # (A bare string would match its substrings: "hang" would
+            # sweep-check an "an" verb.)
+            raise ValueError(
+                f"FlowGroundingConfig.carry_sweep_verbs must be a sequence "
+                f"of verbs (non-empty strings), got {verbs!r}")
         if self.reanchor_window_px < 3 or self.reanchor_window_px % 2 == 0:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_window_px must be odd and "

@@ -460,6 +460,15 @@ def test_bad_config_names_the_field():
         FlowGroundingConfig(reanchor_gap_min_seen=1.5)
     with pytest.raises(ValueError, match="reanchor_grid_max_points"):
         FlowGroundingConfig(reanchor_grid_max_points=-1)
+    with pytest.raises(ValueError, match="carry_sweep_verbs"):
+        FlowGroundingConfig(carry_sweep_verbs="hang")
+    with pytest.raises(ValueError, match="carry_sweep_verbs"):
+        FlowGroundingConfig(carry_sweep_verbs=("hang", ""))
+    for name in ("reanchor_static_min_iou", "hand_contact_search_frames",
+                 "top_only_extrusion_m",
+                 "reanchor_first_pass_forward_backward_px"):
+        with pytest.raises(ValueError, match=name):
+            FlowGroundingConfig(**{name: -1})
 
 
 # ---------------------------------------------------------------------------
