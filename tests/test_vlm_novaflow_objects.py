@@ -20,9 +20,12 @@ from novaplan_drake.backends.vlm.instructions import (
 )
 from novaplan_drake.backends.vlm.scene_graph import (
     OBJECT_KIND,
+    PerceivedObject,
+    SceneGraph,
     compare_masks,
     named_object_colours,
 )
+from novaplan_drake.backends.vlm.task_state import relation_shown
 from novaplan_drake.imagine import station_observation
 from novaplan_drake.scenario import load_scenario
 from novaplan_drake.tasks import get_task
@@ -120,6 +123,28 @@ class TestCompletion:
         first = proposals.proposals[0]
         assert (first.verb, first.track_object, first.target) == (
             "hang", "mug_red", "rack_blue")
+
+    def test_a_mug_whose_foot_is_hidden_does_not_hang(self):
+        # hang_mug seed 3 (2026-12-17): the mug stood on the table beyond
+        # the rack's base, its lowest visible point 19 mm up and nothing
+        # seen under it; the critic called it hung.
+        rack = PerceivedObject("rack_blue", OBJECT_KIND, "blue",
+                               np.array([0.617, 0.156, 0.022]), 0.0,
+                               np.array([0.142, 0.138, 0.033]))
+        action = Action(text="hang the red mug on the blue rack",
+                        track_object="mug_red", verb="hang",
+                        object="mug_red", target="rack_blue")
+
+        def mug(bottom_z):
+            size = np.array([0.097, 0.083, 0.078])
+            return PerceivedObject(
+                "mug_red", OBJECT_KIND, "red",
+                np.array([0.516, 0.100, bottom_z + size[2] / 2]), 0.0, size)
+
+        scene = SceneGraph({"rack_blue": rack}, camera=None,
+                           image_size=(848, 480))
+        assert not relation_shown(action, mug(0.019), scene)
+        assert relation_shown(action, mug(0.10), scene)
 
     def test_a_pour_is_done_once_it_was_executed(self):
         scene = render([("plant", (0.62, 0.08, 0.0)),

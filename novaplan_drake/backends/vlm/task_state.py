@@ -580,13 +580,23 @@ def _executed(history, action) -> bool:
                and a.target == action.target for a in history)
 
 
+# A hung mug's bottom is about 10 cm above the table (the rack's arm is at
+# 20 cm). A mug standing on the table whose foot the camera cannot see (the
+# rack's base in front of it) shows its lowest visible point 1-2 cm up with
+# nothing under it in view, which a 1 cm rule took for hanging (hang_mug
+# seed 3, 2026-12-17); lying on its side it shows at most its radius, 3.5 cm.
+HANG_MIN_BOTTOM_M = 0.05
+
+
 def _hangs_on(obj, rack) -> bool:
-    """A mug is off the table and beside (under or on) the rack's arm."""
+    """A mug is clearly off the table (its bottom at least
+    HANG_MIN_BOTTOM_M up) and beside (under or on) the rack's arm."""
     if rack is None or not np.all(np.isfinite(obj.position_W)) or not \
             np.all(np.isfinite(rack.position_W)):
         return False
     reach = float(np.nanmax(rack.size[:2]) / 2 + np.nanmax(obj.size[:2]))
-    return (obj.support != SUPPORT_TABLE and obj.bottom_z > 0.01
+    return (obj.support != SUPPORT_TABLE
+            and obj.bottom_z >= HANG_MIN_BOTTOM_M
             and float(np.linalg.norm(obj.xy - rack.xy)) <= reach)
 
 
