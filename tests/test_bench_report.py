@@ -157,6 +157,22 @@ class TestReport(unittest.TestCase):
             self.assertEqual(printed["rows"], json.loads(json.dumps(
                 report["rows"])))
 
+    def test_a_task_at_one_severity_has_no_robustness_row(self):
+        """Only tasks run at several severities get a curve."""
+        records = [episode("novaplan", severity, seed, True)
+                   for severity in ("clean", "default") for seed in (0, 1)]
+        records += [dict(episode("novaplan", "default", seed, False),
+                         task="sorting") for seed in (0, 1)]
+        with tempfile.TemporaryDirectory() as folder:
+            out = Path(folder)
+            with EpisodeLog(out / EPISODES_FILE) as log:
+                for record in records:
+                    log.append(record)
+            report = build_report(out)
+        self.assertEqual(set(report["robustness"]), {"stacking"})
+        self.assertEqual(set(report["robustness"]["stacking"]["novaplan"]),
+                         {"clean", "default"})
+
     def test_several_folders_are_one_report(self):
         """Two folders: the later one's record of an episode wins, the
         other episodes of both count, the sessions of both are listed and

@@ -142,17 +142,17 @@ def aggregate(records: list) -> list:
 
 
 def robustness(rows: list) -> dict:
-    """{task: {method: {severity: row}}} when rows span several severities."""
-    severities = {row["severity"] for row in rows}
-    if len(severities) < 2:
-        return {}
+    """{task: {method: {severity: row}}} for the tasks whose rows span
+    several severities (a task run at one severity has no curve)."""
     table = {}
     for row in rows:
         table.setdefault(row["task"], {}).setdefault(
             row["method"], {})[row["severity"]] = {
                 k: row[k] for k in ("trials", "successes", "success_rate",
                                     "wilson_low", "wilson_high")}
-    return table
+    return {task: methods for task, methods in table.items()
+            if len({severity for by_severity in methods.values()
+                    for severity in by_severity}) >= 2}
 
 
 def missing_episodes(records: list, meta: dict) -> list:
