@@ -146,6 +146,36 @@ class TestCompletion:
         assert not relation_shown(action, mug(0.019), scene)
         assert relation_shown(action, mug(0.10), scene)
 
+    def test_a_drawer_is_open_at_8_cm_toward_the_camera(self):
+        import types
+        camera = types.SimpleNamespace(position_W=np.array([1.1, 0.0, 0.5]))
+        size = np.array([0.012, 0.16, 0.07])
+
+        def front(x):
+            return PerceivedObject("drawer_right", OBJECT_KIND, "green",
+                                   np.array([x, -0.0875, 0.05]), 0.0, size,
+                                   from_depth=True)
+
+        action = Action(text="open the right drawer",
+                        track_object="drawer_right", verb="open",
+                        object="drawer_right")
+        vlm = EmbeddedVlm()
+        closed = front(0.51)
+        success, mode, reason = vlm._verify_slide(action, closed,
+                                                  front(0.62), camera)
+        assert success and "11.0 cm toward the camera" in reason
+        success, mode, reason = vlm._verify_slide(action, closed,
+                                                  front(0.58), camera)
+        assert not success and mode == FailureMode.MISALIGNMENT, reason
+        success, mode, _ = vlm._verify_slide(action, closed, front(0.512),
+                                             camera)
+        assert not success and mode == FailureMode.NO_CHANGE
+        close = Action(text="close the right drawer",
+                       track_object="drawer_right", verb="close",
+                       object="drawer_right")
+        assert vlm._verify_slide(close, front(0.62), closed, camera)[0]
+        assert not vlm._verify_slide(close, closed, front(0.62), camera)[0]
+
     def test_a_pour_is_done_once_it_was_executed(self):
         scene = render([("plant", (0.62, 0.08, 0.0)),
                         ("can_blue", (0.42, -0.14, 0.0), 90.0)])

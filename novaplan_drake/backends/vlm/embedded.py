@@ -177,8 +177,10 @@ class EmbeddedVlmConfig:
         default_factory=lambda: ["yellow"])
     tight_seated_m: float = 0.006
     # A drawer is opened (closed) when its front moved at least this toward
-    # (away from) the camera (m); NovaFlow's drawer task wants 8 cm.
-    slide_min_m: float = 0.06
+    # (away from) the camera (m): NovaFlow's drawer task, and the search's,
+    # call a drawer open at 8 cm of its 13 cm travel. (At 6 cm a video that
+    # pulled it 7.6 cm, measured 7.0, passed: open_drawer seed 3.)
+    slide_min_m: float = 0.08
 
     def validate(self) -> None:
         checks = [
