@@ -170,6 +170,18 @@ class TestCompletion:
         success, mode, _ = vlm._verify_slide(action, closed, front(0.512),
                                              camera)
         assert not success and mode == FailureMode.NO_CHANGE
+        # A retry that pulls the rest of the way counts from the start of
+        # the first attempt (7 cm, then 3.5 cm more).
+        retry = EmbeddedVlm()
+        assert not retry._verify_slide(action, closed, front(0.58),
+                                       camera)[0]
+        success, _, reason = retry._verify_slide(action, front(0.58),
+                                                 front(0.615), camera)
+        assert success and "10.5 cm" in reason and "3.5 cm in this step" \
+            in reason, reason
+        success, mode, _ = retry._verify_slide(action, front(0.615),
+                                               front(0.616), camera)
+        assert mode == FailureMode.NONE, "still open: no change is fine"
         close = Action(text="close the right drawer",
                        track_object="drawer_right", verb="close",
                        object="drawer_right")

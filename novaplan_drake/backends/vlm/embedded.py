@@ -248,6 +248,11 @@ class EmbeddedVlm:
         # NovaFlow's objects named by the goal and the actions seen (name ->
         # colours), perceived whole in every image.
         self._named: dict = {}
+        # Where each drawer's front was in the first start image of an
+        # "open" it was shown (name -> position_W): an opening is judged
+        # from there, so a retry that pulls the rest of the way counts
+        # (the conversation's earlier images, as a real model has them).
+        self._slide_origins: dict = {}
         self._calls = dict.fromkeys(CONTRACT_NAMES, 0)
         self._last_replies = {}
 
@@ -766,20 +771,30 @@ class EmbeddedVlm:
     def _verify_slide(self, action, before, after, camera):
         """A drawer opened (closed) when its front came toward (went away
         from) the camera by at least `slide_min_m`, measured with depth in
-        the start and post-execution images. The video's last frame is not
-        compared: the hand that pulled still covers the front there."""
+        the start and post-execution images; an opening from the start
+        image of the first attempt to open that drawer (a retry finishes
+        the pull). The video's last frame is not compared: the hand that
+        pulled still covers the front there."""
         name = display_name(action.track_object)
+        step_travel = float(np.linalg.norm(after.position_W
+                                           - before.position_W))
+        if action.verb == "open":
+            # From where it was before the first attempt to open it.
+            before = self._slide_origins.setdefault(action.track_object,
+                                                    before)
         travel = float(np.linalg.norm(after.position_W - before.position_W))
         nearer = (np.linalg.norm(before.position_W - camera.position_W)
                   - np.linalg.norm(after.position_W - camera.position_W))
         wanted = 1.0 if action.verb == "open" else -1.0
         moved = f"its front moved {100 * travel:.1f} cm"
+        if abs(travel - step_travel) > 0.005:
+            moved += f" ({100 * step_travel:.1f} cm in this step)"
         state = "open" if action.verb == "open" else "closed"
         if travel >= self._config.slide_min_m and wanted * nearer > 0:
             return (True, FailureMode.NONE,
                     f"the {name} is {state}: {moved} "
                     f"{'toward' if nearer > 0 else 'away from'} the camera")
-        if travel < self._config.no_change_m:
+        if step_travel < self._config.no_change_m:
             return (False, FailureMode.NO_CHANGE,
                     f"the {name} did not move ({moved})")
         return (False, FailureMode.MISALIGNMENT,
