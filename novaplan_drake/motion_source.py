@@ -390,7 +390,14 @@ class MotionSource(LeafSystem):
         if (command == StepCommand.EXECUTE and motion.id != 0
                 and motion.id != new.last_started_id
                 and new.status != MotionStatus.RUNNING):
-            self._start(new, motion, q_measured, now)
+            # From the command the controller holds, not from where the arm
+            # sags to under it (pressing on an object it can be a centimetre
+            # off): a transit planned from the measured position made the
+            # command jump by that much, which the safety filter refuses
+            # and then keeps refusing as the transit runs on without it.
+            q_start = (commanded_state(new.tracking, now, self._period)[0]
+                       if new.tracking.q.size else q_measured)
+            self._start(new, motion, q_start, now)
         if new.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             self._step_transit(new, q_measured, now)
         if new.phase in (MotionPhase.APPROACH, MotionPhase.TRACK,
@@ -402,7 +409,7 @@ class MotionSource(LeafSystem):
     # ----- starting a motion -----
 
     def _start(self, new: MotionSourceState, motion: GroundedMotion,
-               q_measured: np.ndarray, now: float):
+               q_start: np.ndarray, now: float):
         started = time.perf_counter()
         new.last_started_id = motion.id
         new.motion_id = motion.id
@@ -416,12 +423,12 @@ class MotionSource(LeafSystem):
         new.phase_start_time = now
         timings = {}
         try:
-            self._prepare(new, motion, q_measured, now, timings)
+            self._prepare(new, motion, q_start, now, timings)
         finally:
             timings["total"] = time.perf_counter() - started
             new.timings = timings
 
-    def _prepare(self, new, motion, q_measured, now, timings):
+    def _prepare(self, new, motion, q_start, now, timings):
         config = self._config
         collision_model = self._collision_model
         if not motion.valid:
@@ -445,11 +452,11 @@ class MotionSource(LeafSystem):
                    else new.gripper_opening)
         tolerance = -config.tracking_collision_tolerance
 
-        # The first pose: a collision-free IK solution near the measured q.
+        # The first pose: a collision-free IK solution near the start.
         clock = time.perf_counter()
         with collision_model.padding_as(tolerance):
             first = solve_collision_free_ik(
-                self._model, collision_model, track.X_WE[0], q_measured,
+                self._model, collision_model, track.X_WE[0], q_start,
                 opening, config.transit)
         timings["ik"] = time.perf_counter() - clock
         if not first.success:
@@ -473,7 +480,7 @@ class MotionSource(LeafSystem):
             new.notes = new.notes + (note,)
 
         plan = plan_transit_to_configuration(
-            self._model, collision_model, q_measured, q_goal, opening,
+            self._model, collision_model, q_start, q_goal, opening,
             config.transit)
         for key, value in plan.timings.items():
             timings[key] = timings.get(key, 0.0) + value

@@ -183,6 +183,27 @@ class TestMotionSource(MotionSourceHarness):
         self.assertEqual(self.report().status, MotionStatus.DONE)
         np.testing.assert_allclose(self.q_desired(), q_done)
 
+    def test_a_motion_starts_from_the_held_command_not_the_sagging_arm(self):
+        """The transit begins where the command is: an arm 10 mrad under
+        its command (pressing on something) does not make the command
+        jump (the safety filter refuses 2.6 mrad a millisecond)."""
+        sag = np.zeros(7)
+        sag[1] = -0.010
+        held = self.q_desired().copy()
+        self.set_measured(held + sag)
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          grasp_and_lift())
+        steps = []
+        previous = [held]
+
+        def record(report):
+            q = self.q_desired().copy()
+            steps.append(np.max(np.abs(q - previous[0])))
+            previous[0] = q
+        self.step(3, follow=lambda q: q + sag, on_step=record)
+        self.assertEqual(self.report().phase, MotionPhase.TRANSIT)
+        self.assertLess(max(steps), 0.002, steps)
+
     def test_return_configuration_adds_a_transit_home(self):
         """With a return configuration the motion ends back at it."""
         self.make(MotionSourceConfig(return_configuration=list(FR3_Q_READY)))
