@@ -82,8 +82,9 @@ class AssemblyTask(Task):
     pegs_upper: tuple = (0.48, 0.2)
     jammed: tuple = ()  # pegs that start jammed (the recovery variant)
     # After an insertion the arm would hover over the board, between the
-    # front camera and the pegs that wait behind it ("the segmenter found no
-    # 'peg_blue' in frame 0" on both methods' second step, 2026-12-17).
+    # front camera and the pegs that wait behind it. (Only after a motion
+    # that completes: one that fails holds where it stopped, which is what
+    # hid peg_blue on both methods' second step on 2026-12-17.)
     return_to_ready: bool = True
     # First simulated time each peg was seen inserted (observe()).
     first_inserted: dict = dc.field(default_factory=dict)
