@@ -62,14 +62,14 @@ The pipeline, stage by stage (each a plain function below):
 6. Grasp selection on the REAL frame: the track object's points in the
    observation's depth (its pixels are the video's frame-0 mask, since the
    video starts from that frame) go to the grasp proposer with the scene
-   cloud (an object seen from its top alone, a block low in an open
-   drawer, is first extruded down towards its support:
-   `complete_top_only_cloud`); each candidate, best first, is checked along the whole object
-   path (see `check_grasp_along_path`): approach tilt, clearance above the
-   support, the arm's reach, inverse kinematics with the arm's model when
-   one is given, and the gripper's boxes against the scene cloud. Hand
-   flow that carries the object uses the same grasp selection, along the
-   object path the hand's motion implies.
+   cloud (an object seen from its top alone, a block low in an open drawer,
+   is first extruded down towards its support: `complete_top_only_cloud`);
+   each candidate, best first, is checked along the whole object path (see
+   `check_grasp_along_path`): approach tilt, clearance above the support,
+   the arm's reach, inverse kinematics with the arm's model when one is
+   given, and the gripper's boxes against the scene cloud. Hand flow that
+   carries the object uses the same grasp selection, along the object path
+   the hand's motion implies.
 7. The end-effector path: pre-grasp above the grasp (X_WE[0], where the
    motion source's transit ends), approach, dwell while the gripper closes,
    the carry X_WE(t) = X_WO(t) X_OE along the video's moving frames (the

@@ -23,20 +23,20 @@ Deterministic: with the default error rates every reply is a function of
 its inputs alone. `error_rate` emulates a fallible model: with that
 probability (drawn from a generator seeded by `seed`, the contract and the
 number of calls of that contract so far, so a run is reproducible from its
-seed) a reply is made wrong but stays on-schema (a proposal moves the wrong object, a verdict flips, a
-ranking is shuffled, another recovery mode is chosen, completion flips).
-`call_failure_rate` makes calls fail outright (VlmCallError), as a server
-that times out would.
+seed) a reply is made wrong but stays on-schema (a proposal moves the wrong
+object, a verdict flips, a ranking is shuffled, another recovery mode is
+chosen, completion flips). `call_failure_rate` makes calls fail outright
+(VlmCallError), as a server that times out would.
 
 Verification compares the track object's pose in the post-execution image
 with its pose in the target image, both from the same silhouette estimator
 (so their biases cancel), or, for a block put on a block, with the sub-goal
-centred on that block (an imagined target can be off itself): success within `success_tolerance_m` (1 cm) at
-the same support height, or for a block put into a bin, resting on that
-bin's floor anywhere between its walls (in a tight one, seated flush);
-`misalignment` up to `misalignment_max_m`;
-`slippage` when it rests lower than the target shows (dropped, slipped
-off); `no_change` when it did not move from the start image (or
+centred on that block (an imagined target can be off itself): success
+within `success_tolerance_m` (1 cm) at the same support height, or for a
+block put into a bin, resting on that bin's floor anywhere between its
+walls (in a tight one, seated flush); `misalignment` up to
+`misalignment_max_m`; `slippage` when it rests lower than the target
+shows (dropped, slipped off); `no_change` when it did not move from the start image (or
 `wrong_object` when something else did); `other` otherwise. Recovery reads
 the same discrepancy: a small misalignment at the right height ->
 non-prehensile poke (one fingertip, contact pixel on the object's side

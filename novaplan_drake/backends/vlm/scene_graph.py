@@ -5,9 +5,10 @@ vision-language model in its prompt: the task's object catalogue (2-inch
 cubes `block_<colour>` and open sorting bins `bin_<colour>`, see
 models/author_models.py; the nouns of NovaFlow's objects and the look of
 the plant and of the cabinet's drawer fronts) and its colour palette.
-What it reads is the image: an `Observation` (rgb, depth, intrinsics,
-X_WC) or a bare RGB array (a video frame) seen by a known camera. It never reads simulator state, labels
-or any hidden channel of a generated video (shared/DESIGN.md section 5).
+What it reads is the image: an `Observation` (rgb, depth, intrinsics, X_WC)
+or a bare RGB array (a video frame) seen by a known camera. It never reads
+simulator state, labels or any hidden channel of a generated video
+(shared/DESIGN.md section 5).
 
 Perception, per image:
 
