@@ -13,6 +13,11 @@ On an execute command with a new valid GroundedMotion, `MotionSource`
      back to that configuration (the ready pose), so that the arm is out of
      the camera's view for the next observation (it would park over an
      opened drawer and hide what lies in it).
+A motion that fails once the arm has moved (approach, track, retreat) is,
+with `return_configuration`, followed by a back-off (release, then the TCP
+straight back along its z axis) and the return before the failure is
+reported, for the same reason: the next observation must see what the
+motion failed on, not the arm in front of it.
 Steps 2-4 run Drake's differential IK through a DifferentialIkTrajectorySource
 that this system drives as a component (its own context, its forced update),
 so the per-step IK, its limits and its failure detection are that system's.
@@ -76,6 +81,8 @@ class MotionPhase:
     APPROACH = "approach"
     TRACK = "track"
     RETREAT = "retreat"
+    # After a failure: release and back straight off, before the return.
+    BACKOFF = "backoff"
     RETURN = "return"
     DONE = "done"
     FAILED = "failed"
@@ -122,6 +129,18 @@ class MotionSourceConfig:
     # stay where the retreat ended). A return that cannot be planned ends
     # the motion where it is, with a note: the step itself is done.
     return_configuration: list[float] = dc.field(default_factory=list)
+    # With `return_configuration`, a motion that fails after the arm has
+    # moved (approach, track, retreat) is not reported where it stopped:
+    # the source opens the gripper to the motion's widest opening, waits
+    # `release_time`, backs the TCP off this far along its z axis (out of
+    # the grasp, up from a peg, away from a drawer handle) and returns to
+    # the ready pose; then it reports the failure, with what it did in the
+    # notes. 0 reports the failure where the arm stopped. A held object is
+    # let go where the motion failed, in view, rather than carried to the
+    # ready pose, where the next motion's open gripper would drop it
+    # unseen.
+    failure_backoff_distance: float = 0.06  # m
+    release_time: float = 0.5  # s
 
 
 @dc.dataclass(frozen=True)
@@ -183,6 +202,9 @@ class MotionSourceState:
     timings: dict = dc.field(default_factory=dict)
     phase_durations: dict = dc.field(default_factory=dict)
     notes: tuple = ()
+    # While backing off and returning after a failure: (reason,
+    # failure_kind, failed_phase) of the failure to report at the end.
+    pending_failure: tuple = ()
 
     def __deepcopy__(self, memo):
         return copy.copy(self)
@@ -401,7 +423,7 @@ class MotionSource(LeafSystem):
         if new.phase in (MotionPhase.TRANSIT, MotionPhase.RETURN):
             self._step_transit(new, q_measured, now)
         if new.phase in (MotionPhase.APPROACH, MotionPhase.TRACK,
-                         MotionPhase.RETREAT):
+                         MotionPhase.RETREAT, MotionPhase.BACKOFF):
             self._step_tracking(new, robot_state, now)
         state.get_mutable_abstract_state(self._state_index).set_value(new)
         return EventStatus.Succeeded()
@@ -419,6 +441,7 @@ class MotionSource(LeafSystem):
         new.approach = None
         new.track = PoseTrajectory.empty()
         new.timings, new.phase_durations, new.notes = {}, {}, ()
+        new.pending_failure = ()
         new.phase = MotionPhase.PLANNING
         new.phase_start_time = now
         timings = {}
@@ -580,10 +603,7 @@ class MotionSource(LeafSystem):
 
     def _fail(self, new: MotionSourceState, now: float, reason: str,
               hold_q=None):
-        new.status = MotionStatus.FAILED
-        new.reason = reason
-        new.failure_kind = _kind_of(reason)
-        new.failed_phase = new.phase
+        failed_phase = new.phase
         self._end_phase(new, now)
         new.phase = MotionPhase.FAILED
         if hold_q is not None:
@@ -592,11 +612,42 @@ class MotionSource(LeafSystem):
             new.tracking = dc.replace(new.tracking,
                                       v=np.zeros(self._num_joints),
                                       v_previous=np.zeros(self._num_joints))
+        if new.pending_failure:
+            # The back-off or the return after a failure failed: report the
+            # first failure, where the arm is now.
+            new.notes = new.notes + (
+                f"the {failed_phase} after the failure stopped: {reason}",)
+            self._report_pending_failure(new)
+            return
+        new.status = MotionStatus.FAILED
+        new.reason = reason
+        new.failure_kind = _kind_of(reason)
+        new.failed_phase = failed_phase
+        config = self._config
+        if (failed_phase in (MotionPhase.APPROACH, MotionPhase.TRACK,
+                             MotionPhase.RETREAT)
+                and config.return_configuration
+                and config.failure_backoff_distance > 0):
+            self._begin_backoff(new, now)
+
+    def _begin_backoff(self, new: MotionSourceState, now: float):
+        """Release and back off (then return) before reporting a failure."""
+        new.pending_failure = (new.reason, new.failure_kind,
+                               new.failed_phase)
+        new.status = MotionStatus.RUNNING
+        self._begin_tracking_phase(new, MotionPhase.BACKOFF,
+                                   self._backoff_trajectory(new), now)
+
+    def _report_pending_failure(self, new: MotionSourceState):
+        new.reason, new.failure_kind, new.failed_phase = new.pending_failure
+        new.pending_failure = ()
+        new.status = MotionStatus.FAILED
+        new.phase = MotionPhase.FAILED
 
     def _end_phase(self, new: MotionSourceState, now: float):
         if new.phase in (MotionPhase.TRANSIT, MotionPhase.APPROACH,
                          MotionPhase.TRACK, MotionPhase.RETREAT,
-                         MotionPhase.RETURN):
+                         MotionPhase.BACKOFF, MotionPhase.RETURN):
             new.phase_durations = {**new.phase_durations,
                                    new.phase: now - new.phase_start_time}
 
@@ -666,7 +717,8 @@ class MotionSource(LeafSystem):
         if tracking.status == MotionStatus.RUNNING:
             if config.check_tracking_collisions:
                 self._check_command_collision(new, now, elapsed, q_previous)
-                if new.status == MotionStatus.FAILED:
+                if (new.status == MotionStatus.FAILED
+                        or new.phase != phase):  # failed, maybe backing off
                     return
             limit = (new.phase_trajectory.duration + config.ik.settle_time
                      + config.timeout_margin)
@@ -691,6 +743,14 @@ class MotionSource(LeafSystem):
             self._finish(new)
 
     def _finish(self, new: MotionSourceState):
+        if new.pending_failure:
+            new.notes = new.notes + (
+                "after the failure: released, backed off "
+                f"{self._config.failure_backoff_distance:.2f} m"
+                + (" and returned to the ready pose"
+                   if new.phase == MotionPhase.RETURN else ""),)
+            self._report_pending_failure(new)
+            return
         new.phase = MotionPhase.DONE
         new.status = MotionStatus.DONE
         durations = ", ".join(f"{name} {seconds:.2f} s" for name, seconds
@@ -745,6 +805,31 @@ class MotionSource(LeafSystem):
                        1.875 * config.retreat_height / config.approach_speed)
         return straight_pose_trajectory(X_WE_end, X_WE_up, duration,
                                         new.motion_id, new.gripper_opening)
+
+    def _backoff_trajectory(self, new: MotionSourceState) -> PoseTrajectory:
+        """Open, hold `release_time`, then straight back along the TCP's
+        -z by `failure_backoff_distance`, from the held command."""
+        config = self._config
+        self._plant.SetPositions(self._plant_context, new.tracking.q)
+        X_WE_now = self._model.tcp_frame().CalcPoseInWorld(
+            self._plant_context)
+        X_WE_back = X_WE_now @ RigidTransform(
+            [0.0, 0.0, -config.failure_backoff_distance])
+        opening = new.gripper_opening
+        if new.track.gripper is not None:
+            opening = max(opening, float(np.max(new.track.gripper.openings)))
+        duration = max(config.min_straight_move_duration,
+                       1.875 * config.failure_backoff_distance
+                       / config.approach_speed)
+        straight = straight_pose_trajectory(X_WE_now, X_WE_back, duration,
+                                            new.motion_id, opening)
+        release = max(config.release_time, 0.0)
+        if release <= 0.0:
+            return straight
+        return PoseTrajectory(
+            id=new.motion_id,
+            times=np.concatenate([[0.0], straight.times + release]),
+            X_WE=(X_WE_now,) + straight.X_WE, gripper=straight.gripper)
 
     def _step_tracker(self, tracking: TrackingState,
                       trajectory: PoseTrajectory, robot_state,

@@ -310,6 +310,93 @@ class TestMotionSource(MotionSourceHarness):
             self.assertEqual(report.failed_phase, failed_phase)
             self.assertIn("an obstacle box", report.reason)
 
+    def test_failure_with_a_ready_pose_releases_backs_off_and_returns(self):
+        """With a return configuration, a motion stopped on a foreseen
+        collision mid-track lets go, backs off up its tool axis and goes
+        back to the ready pose before the failure is reported; with no
+        back-off distance it is reported where the arm stopped."""
+        # A low wall: 6 cm up, the fingers are clear of it.
+        self.collision_model.set_obstacle_boxes([ObstacleBox(
+            "wall", (0.12, 0.02, 0.04), RigidTransform([0.5, -0.05, 0.02]))])
+        times = np.linspace(0.0, 1.5, 31)
+        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
+                                                           0])
+                      for t in times)
+        motion = GroundedMotion(
+            id=7, source=MotionSourceKind.OBJECT, valid=True, times=times,
+            X_WE=poses, gripper=GripperSchedule(np.array([0.0, 0.1]),
+                                                np.array([0.085, 0.0])))
+        for distance in (0.06, 0.0):
+            self.make(MotionSourceConfig(
+                reachability_samples=0, failure_backoff_distance=distance,
+                return_configuration=list(FR3_Q_READY)))
+            self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                              motion)
+            statuses, backoff_tcp = [], []
+
+            def record(report):
+                statuses.append(report.status)
+                if report.phase == MotionPhase.BACKOFF:
+                    backoff_tcp.append(self.tcp(self.q_desired()))
+            phases = self.step(5000, on_step=record)
+            report = self.report()
+            self.assertEqual(report.status, MotionStatus.FAILED)
+            self.assertEqual(report.failure_kind, FailureKind.COLLISION,
+                             report.reason)
+            self.assertEqual(report.failed_phase, MotionPhase.TRACK)
+            self.assertIn("an obstacle box", report.reason)
+            # FAILED is reported once, at the end.
+            self.assertEqual(statuses.count(MotionStatus.FAILED), 1)
+            opening = self.dut.GetOutputPort("gripper_opening").Eval(
+                self.context)[0]
+            if distance == 0.0:
+                self.assertEqual(phases[-2:], [MotionPhase.TRACK,
+                                               MotionPhase.FAILED])
+                self.assertEqual(opening, 0.0)
+                continue
+            self.assertEqual(phases[-4:], [
+                MotionPhase.TRACK, MotionPhase.BACKOFF, MotionPhase.RETURN,
+                MotionPhase.FAILED])
+            self.assertEqual(opening, 0.085)
+            np.testing.assert_allclose(self.q_desired(), FR3_Q_READY,
+                                       atol=0.02)
+            self.assertIn("backoff", report.phase_durations)
+            self.assertIn("return", report.phase_durations)
+            self.assertTrue(any("returned to the ready pose" in note
+                                for note in report.notes), report.notes)
+            # Straight up the tool axis (down, for this grasp) by 6 cm,
+            # the orientation kept.
+            rise = (backoff_tcp[-1].translation()
+                    - backoff_tcp[0].translation())
+            np.testing.assert_allclose(rise, [0, 0, 0.06], atol=3e-3)
+            self.assertLess(backoff_tcp[0].rotation().InvertAndCompose(
+                backoff_tcp[-1].rotation()).ToAngleAxis().angle(), 0.01)
+
+    def test_a_return_that_cannot_start_reports_the_first_failure(self):
+        """Backed off but still beside a tall wall, the return cannot
+        start: the first failure is reported, with why it stayed."""
+        self.collision_model.set_obstacle_boxes([ObstacleBox(
+            "wall", (0.12, 0.02, 0.16), RigidTransform([0.5, -0.05, 0.08]))])
+        times = np.linspace(0.0, 1.5, 31)
+        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
+                                                           0])
+                      for t in times)
+        motion = GroundedMotion(id=8, source=MotionSourceKind.OBJECT,
+                                valid=True, times=times, X_WE=poses)
+        self.make(MotionSourceConfig(reachability_samples=0,
+                                     return_configuration=list(FR3_Q_READY)))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        phases = self.step(5000)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failed_phase, MotionPhase.TRACK)
+        self.assertIn("track of motion 8", report.reason)
+        self.assertEqual(phases[-2:], [MotionPhase.BACKOFF,
+                                       MotionPhase.FAILED])
+        self.assertTrue(any(note.startswith("no return to the ready pose")
+                            for note in report.notes), report.notes)
+
     def test_hold_command_does_not_start(self):
         """With step_command HOLD a new motion is not started."""
         self.dut.GetInputPort("step_command").FixValue(
