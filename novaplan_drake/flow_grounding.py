@@ -360,10 +360,12 @@ class FlowGroundingConfig:
     carry_exclusion_m: float = 0.005
     # The actions whose grasp choice prefers a clean carry sweep: those
     # that bring the object beside something at its goal (a mug onto a
-    # rack's arm). For placing on or into something it was measured to
+    # rack's arm; a peg into a board, whose top is beside the fingers when
+    # the peg is in: a grasp at the peg's middle drives them into it, one
+    # near its top does not). For placing on something it was measured to
     # hurt (stacking seed 0: 0 layers with it, 4 without; it preferred
     # wider grasps that slipped).
-    carry_sweep_verbs: tuple = ("hang",)
+    carry_sweep_verbs: tuple = ("hang", "insert")
     # Scene cloud voxel size, m.
     scene_voxel_m: float = 0.005
 

@@ -102,10 +102,11 @@ def test_the_grasp_that_misses_the_wall_at_the_goal_wins():
     assert any("sweeps through" in r for r in choice.rejections)
 
 
-def test_the_sweep_applies_to_hanging_only_by_default():
-    # Placing on or into something keeps the proposer's order (the sweep
-    # was measured to hurt stacking); hanging prefers the clean sweep.
-    assert FlowGroundingConfig().carry_sweep_verbs == ("hang",)
+def test_the_sweep_applies_to_hanging_and_inserting_by_default():
+    # Placing on something keeps the proposer's order (the sweep was
+    # measured to hurt stacking); hanging and inserting prefer the clean
+    # sweep.
+    assert FlowGroundingConfig().carry_sweep_verbs == ("hang", "insert")
     scene = np.vstack([_table(), _wall_beside_goal_in_x()])
     choice = select_grasp(_cube_points(START), scene, _path(), PROPOSER,
                           CONFIG, carry_sweep=False)
@@ -355,3 +356,44 @@ def test_an_object_seen_from_the_side_is_left_as_it_is():
                                         dataclasses.replace(
                                             CONFIG, top_only_extrusion_m=0))
     assert what == "" and off.shape == patch.shape
+
+
+def test_a_peg_inserted_into_a_board_is_held_near_its_top():
+    """A 7 cm peg goes 3 cm deep into a hole of a board beside it: a grasp
+    at its middle would drive the fingertips (21 mm ahead of the TCP) into
+    the board's top; the lower-scored grasp 2 cm from its top misses it."""
+    radius, height, depth = 0.02, 0.07, 0.03
+    start = np.array([0.45, 0.0, 0.0])  # the peg's bottom centre
+    hole = np.array([0.6, 0.0, 0.035 - depth])
+    angles = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    side = np.array([[radius * np.cos(a), radius * np.sin(a), z]
+                     for a in angles for z in np.arange(0, height, 0.005)])
+    top = _grid(np.linspace(-0.014, 0.014, 5), np.linspace(-0.014, 0.014, 5),
+                [height])
+    peg = np.vstack([side, top]) + start
+    board = _grid(np.arange(0.52, 0.68, 0.005), np.arange(-0.08, 0.081,
+                                                          0.005), [0.035])
+    board = board[np.linalg.norm(board[:, :2] - hole[:2], axis=1)
+                  > radius + 0.001]
+    scene = np.vstack([_table(), board])
+    lift = [start + [0, 0, 0.1 * s] for s in np.linspace(0, 1, 6)]
+    carry = [start + [0.15 * s, 0, 0.1] for s in np.linspace(0, 1, 11)[1:]]
+    down = [hole + [0, 0, (0.1 - hole[2]) * (1 - s)]
+            for s in np.linspace(0, 1, 11)[1:]]
+    path = [RigidTransform(p) for p in lift + carry + down]
+
+    def candidate(tcp_height, score):
+        return GraspCandidate(X_OG=RigidTransform(CLOSE_ALONG_Y,
+                                                  [0.0, 0.0, tcp_height]),
+                              score=score, opening=2 * radius,
+                              metadata={"pregrasp_opening": 2 * radius
+                                        + 0.02})
+    proposer = Proposer([candidate(0.035, 0.9), candidate(0.055, 0.5)])
+    choice = select_grasp(peg, scene, path, proposer, CONFIG)
+    assert choice.success and choice.reason == "", choice.reason
+    assert choice.X_OE.translation()[2] == pytest.approx(0.055)
+    assert any("sweeps through" in r for r in choice.rejections)
+    # Without the sweep (a plain placement) the middle grasp is kept.
+    plain = select_grasp(peg, scene, path, proposer, CONFIG,
+                         carry_sweep=False)
+    assert plain.X_OE.translation()[2] == pytest.approx(0.035)
