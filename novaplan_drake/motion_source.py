@@ -140,7 +140,7 @@ class MotionSourceConfig:
     # ready pose, where the next motion's open gripper would drop it
     # unseen.
     failure_backoff_distance: float = 0.06  # m
-    release_time: float = 0.5  # s
+    release_time: float = 0.8  # s (the 2F-85 opens fully in ~0.6 s)
 
 
 @dc.dataclass(frozen=True)
@@ -613,11 +613,16 @@ class MotionSource(LeafSystem):
                                       v=np.zeros(self._num_joints),
                                       v_previous=np.zeros(self._num_joints))
         if new.pending_failure:
-            # The back-off or the return after a failure failed: report the
-            # first failure, where the arm is now.
             new.notes = new.notes + (
-                f"the {failed_phase} after the failure stopped: {reason}",)
-            self._report_pending_failure(new)
+                f"after the failure: the {failed_phase} stopped: {reason}",)
+            # A back-off that cannot move (a pull that ended stuck at a
+            # joint limit stays stuck going on the same way) still leaves
+            # the transit, which needs no straight line: try the return
+            # from here. Otherwise report the first failure, where the arm
+            # is now.
+            if not (failed_phase == MotionPhase.BACKOFF
+                    and self._begin_return(new, now)):
+                self._report_pending_failure(new)
             return
         new.status = MotionStatus.FAILED
         new.reason = reason
@@ -730,6 +735,10 @@ class MotionSource(LeafSystem):
             return
         # The component finished this phase.
         self._end_phase(new, now)
+        if phase == MotionPhase.BACKOFF:
+            new.notes = new.notes + (
+                f"after the failure: released and backed off "
+                f"{config.failure_backoff_distance:.2f} m",)
         if phase == MotionPhase.APPROACH:
             self._begin_tracking_phase(new, MotionPhase.TRACK, new.track,
                                        now)
@@ -744,11 +753,9 @@ class MotionSource(LeafSystem):
 
     def _finish(self, new: MotionSourceState):
         if new.pending_failure:
-            new.notes = new.notes + (
-                "after the failure: released, backed off "
-                f"{self._config.failure_backoff_distance:.2f} m"
-                + (" and returned to the ready pose"
-                   if new.phase == MotionPhase.RETURN else ""),)
+            if new.phase == MotionPhase.RETURN:
+                new.notes = new.notes + (
+                    "after the failure: returned to the ready pose",)
             self._report_pending_failure(new)
             return
         new.phase = MotionPhase.DONE

@@ -397,6 +397,44 @@ class TestMotionSource(MotionSourceHarness):
         self.assertTrue(any(note.startswith("no return to the ready pose")
                             for note in report.notes), report.notes)
 
+    def test_a_back_off_that_cannot_move_still_returns(self):
+        """A track that runs out of reach fails; a back-off that then
+        stops (here the arm is knocked 0.3 rad off its command as it
+        starts) is followed by the return anyway: the transit needs no
+        straight line. The first failure is what is reported."""
+        times = np.linspace(0.0, 1.5, 31)
+        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0.6 * t / 1.5, 0,
+                                                           0.1])
+                      for t in times)
+        motion = GroundedMotion(id=9, source=MotionSourceKind.OBJECT,
+                                valid=True, times=times, X_WE=poses)
+        self.make(MotionSourceConfig(reachability_samples=0,
+                                     return_configuration=list(FR3_Q_READY)))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        stuck = []
+
+        def follow(q):
+            if self.report().phase != MotionPhase.BACKOFF:
+                return q
+            if not stuck:
+                stuck.append(q + np.array([0.3, 0, 0, 0, 0, 0, 0]))
+            return stuck[0]
+        phases = self.step(5000, follow=follow)
+        report = self.report()
+        self.assertEqual(report.status, MotionStatus.FAILED)
+        self.assertEqual(report.failed_phase, MotionPhase.TRACK)
+        self.assertIn("track of motion 9", report.reason)
+        self.assertEqual(report.failure_kind, FailureKind.IK, report.reason)
+        self.assertEqual(phases[-4:], [MotionPhase.TRACK, MotionPhase.BACKOFF,
+                                       MotionPhase.RETURN,
+                                       MotionPhase.FAILED])
+        self.assertTrue(any("the backoff stopped" in note
+                            for note in report.notes), report.notes)
+        self.assertTrue(any("returned to the ready pose" in note
+                            for note in report.notes), report.notes)
+        np.testing.assert_allclose(self.q_desired(), FR3_Q_READY, atol=0.02)
+
     def test_hold_command_does_not_start(self):
         """With step_command HOLD a new motion is not started."""
         self.dut.GetInputPort("step_command").FixValue(
