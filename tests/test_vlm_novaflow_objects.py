@@ -9,6 +9,8 @@ here. Target images are bare RGB arrays of another rendering, as a video
 frame is.
 """
 
+from dataclasses import replace as dc_replace
+
 import numpy as np
 import pytest
 from station_scenes import render
@@ -182,6 +184,25 @@ class TestCompletion:
         success, mode, _ = retry._verify_slide(action, front(0.615),
                                                front(0.616), camera)
         assert mode == FailureMode.NONE, "still open: no change is fine"
+        # A first attempt whose motion failed part way (7.5 cm) is not
+        # verified; the origin is where the front was before it, as the
+        # observation its video started from showed it.
+        failed_first = EmbeddedVlm()
+        failed_first._note_slide_origin(action, SceneGraph(
+            {"drawer_right": closed}, camera=None, image_size=(848, 480)))
+        failed_first._note_slide_origin(action, SceneGraph(
+            {"drawer_right": front(0.585)}, camera=None,
+            image_size=(848, 480)))
+        success, _, reason = failed_first._verify_slide(
+            action, front(0.585), front(0.6), camera)
+        assert success and "9.0 cm" in reason, reason
+        # Other verbs, or a drawer not in view, keep no origin.
+        other = EmbeddedVlm()
+        other._note_slide_origin(dc_replace(action, verb="close"), SceneGraph(
+            {"drawer_right": closed}, camera=None, image_size=(848, 480)))
+        other._note_slide_origin(action, SceneGraph(
+            {}, camera=None, image_size=(848, 480)))
+        assert other._slide_origins == {}
         close = Action(text="close the right drawer",
                        track_object="drawer_right", verb="close",
                        object="drawer_right")

@@ -488,12 +488,26 @@ class EmbeddedVlm:
         self._note_names(action.track_object, action.target)
         scene = self._scene(VIDEO_PROMPT_EXTENSION, observation,
                             name="observation")
+        self._note_slide_origin(action, scene)
         if language == "Chinese":
             prompt = _chinese_prompt(scene, action)
         else:
             prompt = _english_prompt(scene, action)
         return self._reply(VIDEO_PROMPT_EXTENSION, {"prompt": prompt},
                            language=language)
+
+    def _note_slide_origin(self, action: Action, scene: SceneGraph):
+        """Keeps where a drawer's front is before the first attempt to open
+        it (from the observation the attempt's video starts from), which
+        `_verify_slide` judges the opening from: a first attempt whose
+        motion failed part way is never verified, and the retry's own start
+        would then be the origin (search seed 3 on 2026-12-18: 7.8 cm on
+        the failed pull, 3.7 cm more on the retry, both short of 8 cm)."""
+        if action.verb != "open" or not action.track_object:
+            return
+        front = scene.get(action.track_object)
+        if front is not None:
+            self._slide_origins.setdefault(action.track_object, front)
 
     # ----------------------------------------------------------------------
     # rollout_ranking
