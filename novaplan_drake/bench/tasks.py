@@ -35,6 +35,7 @@ import fcntl
 import importlib
 import json
 import logging
+import multiprocessing
 import os
 import pickle
 import platform
@@ -431,7 +432,6 @@ def run_one_episode(episode_function, key: EpisodeKey, run_dir: str,
 def _process_pool_outcomes(work, call_arguments, workers: int,
                            fresh_process_per_episode: bool):
     import concurrent.futures as futures
-    import multiprocessing
     from concurrent.futures.process import BrokenProcessPool
 
     # Spawn, not fork: Drake, renderers and threads don't survive a fork.
@@ -488,12 +488,21 @@ def _process_pool_outcomes(work, call_arguments, workers: int,
 
 
 def _terminate_workers(pool) -> None:
-    """Terminates a ProcessPoolExecutor's worker processes (the executor
-    has no public way before Python 3.14's terminate_workers)."""
-    for process in list(getattr(pool, "_processes", {}).values()):
-        if process.is_alive():
-            process.terminate()
-    for process in list(getattr(pool, "_processes", {}).values()):
+    """Terminates a ProcessPoolExecutor's worker processes.
+
+    The executor has no public way before Python 3.14's
+    terminate_workers; its workers are this process's multiprocessing
+    children (the runner starts no others), which
+    `multiprocessing.active_children` lists.
+    """
+    terminate = getattr(pool, "terminate_workers", None)
+    if terminate is not None:  # Python 3.14+
+        terminate()
+        return
+    children = multiprocessing.active_children()
+    for process in children:
+        process.terminate()
+    for process in children:
         process.join(timeout=5)
 
 
