@@ -82,9 +82,11 @@ class AssemblyTask(Task):
     pegs_upper: tuple = (0.48, 0.2)
     jammed: tuple = ()  # pegs that start jammed (the recovery variant)
     # After an insertion the arm would hover over the board, between the
-    # front camera and the pegs that wait behind it. (Only after a motion
-    # that completes: one that fails holds where it stopped, which is what
-    # hid peg_blue on both methods' second step on 2026-12-17.)
+    # front camera and the pegs that wait behind it. Also after a motion
+    # that fails once the arm has moved: the source lets go, backs off and
+    # returns (MotionSourceConfig.failure_backoff_distance); before that
+    # it held where it stopped, which hid peg_blue on both methods' second
+    # step on 2026-12-17.
     return_to_ready: bool = True
     # First simulated time each peg was seen inserted (observe()).
     first_inserted: dict = dc.field(default_factory=dict)

@@ -64,7 +64,9 @@ class Task:
     observation_period: float = 0.05
     # Whether the arm goes back to its ready pose after each step, out of
     # the camera's view (MotionSourceConfig.return_configuration): where
-    # it would otherwise park over what the next observation must see.
+    # it would otherwise park over what the next observation must see. A
+    # step whose motion fails after the arm moved then also lets go and
+    # backs off before the return (failure_backoff_distance).
     return_to_ready: bool = False
 
     def load_scenario(self, scenario_text: str = "{}"):
