@@ -62,6 +62,19 @@ def grasp_and_lift(motion_id=1, p_WO=BLOCK_CENTER, lift=0.06, duration=1.5):
                                 np.array([0.085, 0.0])))
 
 
+def straight_motion(motion_id, travel, offset=(0.0, 0.0, 0.0),
+                    gripper=None, duration=1.5):
+    """A grounded motion from the block's centre (+ offset), straight by
+    `travel` (m, world) with the TCP pointing down."""
+    times = np.linspace(0.0, duration, 31)
+    start = BLOCK_CENTER + np.asarray(offset)
+    poses = tuple(RigidTransform(DOWN, start + np.asarray(travel) * t
+                                 / duration) for t in times)
+    return GroundedMotion(id=motion_id, source=MotionSourceKind.OBJECT,
+                          valid=True, times=times, X_WE=poses,
+                          gripper=gripper)
+
+
 class MotionSourceHarness(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
@@ -291,12 +304,7 @@ class TestMotionSource(MotionSourceHarness):
         """A path through a planted wall fails up front, or while tracked."""
         self.collision_model.set_obstacle_boxes([ObstacleBox(
             "wall", (0.12, 0.02, 0.08), RigidTransform([0.5, -0.05, 0.04]))])
-        times = np.linspace(0.0, 1.5, 31)
-        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
-                                                           0])
-                      for t in times)
-        motion = GroundedMotion(id=6, source=MotionSourceKind.OBJECT,
-                                valid=True, times=times, X_WE=poses)
+        motion = straight_motion(6, [0, 0.2, 0])
         for samples, failed_phase in ((5, MotionPhase.PLANNING),
                                       (0, MotionPhase.TRACK)):
             self.make(MotionSourceConfig(reachability_samples=samples))
@@ -318,14 +326,8 @@ class TestMotionSource(MotionSourceHarness):
         # A low wall: 6 cm up, the fingers are clear of it.
         self.collision_model.set_obstacle_boxes([ObstacleBox(
             "wall", (0.12, 0.02, 0.04), RigidTransform([0.5, -0.05, 0.02]))])
-        times = np.linspace(0.0, 1.5, 31)
-        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
-                                                           0])
-                      for t in times)
-        motion = GroundedMotion(
-            id=7, source=MotionSourceKind.OBJECT, valid=True, times=times,
-            X_WE=poses, gripper=GripperSchedule(np.array([0.0, 0.1]),
-                                                np.array([0.085, 0.0])))
+        motion = straight_motion(7, [0, 0.2, 0], gripper=GripperSchedule(
+            np.array([0.0, 0.1]), np.array([0.085, 0.0])))
         for distance in (0.06, 0.0):
             self.make(MotionSourceConfig(
                 reachability_samples=0, failure_backoff_distance=distance,
@@ -377,12 +379,7 @@ class TestMotionSource(MotionSourceHarness):
         start: the first failure is reported, with why it stayed."""
         self.collision_model.set_obstacle_boxes([ObstacleBox(
             "wall", (0.12, 0.02, 0.16), RigidTransform([0.5, -0.05, 0.08]))])
-        times = np.linspace(0.0, 1.5, 31)
-        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0, 0.2 * t / 1.5,
-                                                           0])
-                      for t in times)
-        motion = GroundedMotion(id=8, source=MotionSourceKind.OBJECT,
-                                valid=True, times=times, X_WE=poses)
+        motion = straight_motion(8, [0, 0.2, 0])
         self.make(MotionSourceConfig(reachability_samples=0,
                                      return_configuration=list(FR3_Q_READY)))
         self.dut.GetInputPort("grounded_motion").FixValue(self.context,
@@ -402,12 +399,7 @@ class TestMotionSource(MotionSourceHarness):
         stops (here the arm is knocked 0.3 rad off its command as it
         starts) is followed by the return anyway: the transit needs no
         straight line. The first failure is what is reported."""
-        times = np.linspace(0.0, 1.5, 31)
-        poses = tuple(RigidTransform(DOWN, BLOCK_CENTER + [0.6 * t / 1.5, 0,
-                                                           0.1])
-                      for t in times)
-        motion = GroundedMotion(id=9, source=MotionSourceKind.OBJECT,
-                                valid=True, times=times, X_WE=poses)
+        motion = straight_motion(9, [0.6, 0, 0], offset=(0, 0, 0.1))
         self.make(MotionSourceConfig(reachability_samples=0,
                                      return_configuration=list(FR3_Q_READY)))
         self.dut.GetInputPort("grounded_motion").FixValue(self.context,
