@@ -156,6 +156,8 @@ def build_episode(*, scenario: Scenario, task, method: str = "novaplan",
                     source.GetInputPort("step_command"))
     builder.Connect(source.GetOutputPort("motion_status"),
                     planner.GetInputPort("motion_status"))
+    builder.Connect(source.GetOutputPort("motion_report"),
+                    planner.GetInputPort("motion_report"))
 
     # What the planner thinks, beside the scene in Meshcat.
     if meshcat is not None:

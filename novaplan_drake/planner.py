@@ -37,6 +37,7 @@ from novaplan_drake.backends.vlm.protocol import (
     VlmCallError,
 )
 from novaplan_drake.diff_ik_source import StepCommand
+from novaplan_drake.motion_source import MotionReport
 from novaplan_drake.planner_config import PlannerConfig  # noqa: F401
 from novaplan_drake.run_recorder import RunRecorder
 from novaplan_drake.types import (
@@ -269,7 +270,11 @@ class NovaPlanPlanner(LeafSystem):
 
     Input ports: `rgb_image` (ImageRgba8U), `depth_image` (ImageDepth32F),
     `camera_pose` (RigidTransform X_WC), `robot_state` (vector),
-    `grounded_motion` (GroundedMotion), `motion_status` (1-vector).
+    `grounded_motion` (GroundedMotion), `motion_status` (1-vector), and
+    optionally `motion_report` (MotionReport): when it is connected, a
+    failed motion's reason and the source's notes go into the verdict the
+    recovery policy sees and into the run's record (not connected: "the
+    motion failed", nothing more).
     Output ports: `reference_video` (ReferenceVideo), `step_command`
     (1-vector StepCommand), `planner_state` (PlannerState).
 
@@ -308,6 +313,8 @@ class NovaPlanPlanner(LeafSystem):
         self._grounded = self.DeclareAbstractInputPort(
             "grounded_motion", AbstractValue.Make(GroundedMotion.empty()))
         self._motion_status = self.DeclareVectorInputPort("motion_status", 1)
+        self._motion_report = self.DeclareAbstractInputPort(
+            "motion_report", AbstractValue.Make(MotionReport()))
         self._state_index = self.DeclareAbstractState(
             AbstractValue.Make(PlannerState()))
         ticket = {self.abstract_state_ticket(self._state_index)}
@@ -426,8 +433,10 @@ class NovaPlanPlanner(LeafSystem):
             if status == MotionStatus.FAILED and (
                     state.executed_motion_id == state.reference.id):
                 state.step_command = StepCommand.HOLD
-                self._log(state, now, "motion failed")
-                state.last_verdict = Verdict(False, "the motion failed",
+                reason = "the motion failed" + self._motion_failure(
+                    context, state.executed_motion_id)
+                self._log(state, now, reason)
+                state.last_verdict = Verdict(False, reason,
                                              FailureMode.OTHER)
                 state.phase = Phase.RECOVER
                 return False
@@ -442,6 +451,17 @@ class NovaPlanPlanner(LeafSystem):
         if state.phase == Phase.RECOVER:
             return self._recover(state, context, now)
         return True
+
+    def _motion_failure(self, context, motion_id: int) -> str:
+        """': <reason> (<notes>)' of the source's report of the failed
+        motion, or '' without a connected report of that motion."""
+        if not self._motion_report.HasValue(context):
+            return ""
+        report = self._motion_report.Eval(context)
+        if report.motion_id != motion_id or not report.reason:
+            return ""
+        notes = "; ".join(report.notes)
+        return f": {report.reason}" + (f" ({notes})" if notes else "")
 
     def _start(self, state, context, now) -> bool:
         config = self._config

@@ -19,6 +19,7 @@ from novaplan_drake.planner import (
     beam_search,
 )
 from novaplan_drake.diff_ik_source import StepCommand
+from novaplan_drake.motion_source import MotionReport
 from novaplan_drake.types import (
     Action,
     CameraIntrinsics,
@@ -127,6 +128,32 @@ class TestPhases(PlannerHarness):
         state = self.update()
         self.assertEqual(state.phase, Phase.EXECUTE)
         self.assertEqual(self.command(), StepCommand.EXECUTE)
+
+    def test_a_failed_motion_s_reason_reaches_the_verdict(self):
+        """With the source's report connected, the verdict of a failed
+        motion says why it failed and what the source did after; without
+        it (or for another motion) it says only that it failed."""
+        for report_id, expected in (
+                (1, "the motion failed: collision on path: track of motion "
+                    "1 would collide (after the failure: returned to the "
+                    "ready pose)"),
+                (2, "the motion failed"), (None, "the motion failed")):
+            self.make()
+            if report_id is not None:
+                self.dut.GetInputPort("motion_report").FixValue(
+                    self.context, MotionReport(
+                        motion_id=report_id, status=MotionStatus.FAILED,
+                        reason="collision on path: track of motion 1 "
+                               "would collide",
+                        notes=("after the failure: returned to the ready "
+                               "pose",)))
+            self.update()
+            self.set_world(valid_motion(1), MotionStatus.IDLE)
+            self.assertEqual(self.update().phase, Phase.EXECUTE)
+            self.set_world(valid_motion(1), MotionStatus.FAILED)
+            state = self.update()  # recovers, and grounds the new video
+            self.assertEqual(state.recoveries, 1)
+            self.assertEqual(state.last_verdict.reason, expected)
 
     def test_stale_grounding_waits(self):
         """A grounded motion of an older reference is not executed."""
