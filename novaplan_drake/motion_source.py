@@ -310,6 +310,11 @@ class MotionSource(LeafSystem):
                 f"MotionSourceConfig.return_configuration must have "
                 f"{self._num_joints} joint positions, got "
                 f"{len(config.return_configuration)}")
+        for name in ("failure_backoff_distance", "release_time"):
+            value = getattr(config, name)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"MotionSourceConfig.{name} must be finite "
+                                 f"and non-negative, got {value}")
         self._plant = model.plant
         self._plant_context = self._plant.CreateDefaultContext()
         self._check_models_agree(model, collision_model)
@@ -830,7 +835,7 @@ class MotionSource(LeafSystem):
                        / config.approach_speed)
         straight = straight_pose_trajectory(X_WE_now, X_WE_back, duration,
                                             new.motion_id, opening)
-        release = max(config.release_time, 0.0)
+        release = config.release_time
         if release <= 0.0:
             return straight
         return PoseTrajectory(

@@ -233,6 +233,11 @@ class TestMotionSource(MotionSourceHarness):
         with self.assertRaisesRegex(ValueError, "return_configuration"):
             MotionSource(self.model, self.collision_model,
                          MotionSourceConfig(return_configuration=[0.0]))
+        for name, value in (("failure_backoff_distance", -0.01),
+                            ("release_time", float("nan"))):
+            with self.assertRaisesRegex(ValueError, name):
+                MotionSource(self.model, self.collision_model,
+                             MotionSourceConfig(**{name: value}))
 
     def test_transit_command_is_smooth_and_collision_free(self):
         """Around a planted box the transit's q/v/a agree and stay free."""
