@@ -202,9 +202,10 @@ class MotionSourceState:
     timings: dict = dc.field(default_factory=dict)
     phase_durations: dict = dc.field(default_factory=dict)
     notes: tuple = ()
-    # While backing off and returning after a failure: (reason,
-    # failure_kind, failed_phase) of the failure to report at the end.
-    pending_failure: tuple = ()
+    # Backing off and returning after a failure (status RUNNING, and
+    # reason, failure_kind and failed_phase already the failure's, which
+    # is reported when the return ends or stops).
+    after_failure: bool = False
 
     def __deepcopy__(self, memo):
         return copy.copy(self)
@@ -446,7 +447,7 @@ class MotionSource(LeafSystem):
         new.approach = None
         new.track = PoseTrajectory.empty()
         new.timings, new.phase_durations, new.notes = {}, {}, ()
-        new.pending_failure = ()
+        new.after_failure = False
         new.phase = MotionPhase.PLANNING
         new.phase_start_time = now
         timings = {}
@@ -589,9 +590,7 @@ class MotionSource(LeafSystem):
                 f"approach skipped: the approach pose is {jump:.2f} rad "
                 f"away in joint space"
                 + ("" if edge_free else " and the way in collides"))
-        self._plant.SetPositions(self._plant_context, back.q)
-        X_WE_start = self._model.tcp_frame().CalcPoseInWorld(
-            self._plant_context)
+        X_WE_start = self._tcp_pose(back.q)
         duration = max(config.min_straight_move_duration,
                        1.875 * distance / config.approach_speed)
         approach = straight_pose_trajectory(X_WE_start, X_WE_first,
@@ -617,7 +616,7 @@ class MotionSource(LeafSystem):
             new.tracking = dc.replace(new.tracking,
                                       v=np.zeros(self._num_joints),
                                       v_previous=np.zeros(self._num_joints))
-        if new.pending_failure:
+        if new.after_failure:
             new.notes = new.notes + (
                 f"after the failure: the {failed_phase} stopped: {reason}",)
             # A back-off that cannot move (a pull that ended stuck at a
@@ -627,7 +626,7 @@ class MotionSource(LeafSystem):
             # is now.
             if not (failed_phase == MotionPhase.BACKOFF
                     and self._begin_return(new, now)):
-                self._report_pending_failure(new)
+                self._report_failure(new)
             return
         new.status = MotionStatus.FAILED
         new.reason = reason
@@ -642,15 +641,14 @@ class MotionSource(LeafSystem):
 
     def _begin_backoff(self, new: MotionSourceState, now: float):
         """Release and back off (then return) before reporting a failure."""
-        new.pending_failure = (new.reason, new.failure_kind,
-                               new.failed_phase)
+        new.after_failure = True
         new.status = MotionStatus.RUNNING
         self._begin_tracking_phase(new, MotionPhase.BACKOFF,
                                    self._backoff_trajectory(new), now)
 
-    def _report_pending_failure(self, new: MotionSourceState):
-        new.reason, new.failure_kind, new.failed_phase = new.pending_failure
-        new.pending_failure = ()
+    def _report_failure(self, new: MotionSourceState):
+        """Ends the back-off and return: the failure kept in `new`."""
+        new.after_failure = False
         new.status = MotionStatus.FAILED
         new.phase = MotionPhase.FAILED
 
@@ -757,11 +755,11 @@ class MotionSource(LeafSystem):
             self._finish(new)
 
     def _finish(self, new: MotionSourceState):
-        if new.pending_failure:
+        if new.after_failure:
             if new.phase == MotionPhase.RETURN:
                 new.notes = new.notes + (
                     "after the failure: returned to the ready pose",)
-            self._report_pending_failure(new)
+            self._report_failure(new)
             return
         new.phase = MotionPhase.DONE
         new.status = MotionStatus.DONE
@@ -805,11 +803,14 @@ class MotionSource(LeafSystem):
             f"{new.motion_id} at t={elapsed:.2f} s would collide: {pairs}"),
             hold_q=q_previous)
 
+    def _tcp_pose(self, q) -> RigidTransform:
+        """X_WE at joint positions q, on the source's own plant."""
+        self._plant.SetPositions(self._plant_context, q)
+        return self._model.tcp_frame().CalcPoseInWorld(self._plant_context)
+
     def _retreat_trajectory(self, new: MotionSourceState) -> PoseTrajectory:
         config = self._config
-        self._plant.SetPositions(self._plant_context, new.tracking.q)
-        X_WE_end = self._model.tcp_frame().CalcPoseInWorld(
-            self._plant_context)
+        X_WE_end = self._tcp_pose(new.tracking.q)
         X_WE_up = RigidTransform(
             X_WE_end.rotation(),
             X_WE_end.translation() + [0.0, 0.0, config.retreat_height])
@@ -822,9 +823,7 @@ class MotionSource(LeafSystem):
         """Open, hold `release_time`, then straight back along the TCP's
         -z by `failure_backoff_distance`, from the held command."""
         config = self._config
-        self._plant.SetPositions(self._plant_context, new.tracking.q)
-        X_WE_now = self._model.tcp_frame().CalcPoseInWorld(
-            self._plant_context)
+        X_WE_now = self._tcp_pose(new.tracking.q)
         X_WE_back = X_WE_now @ RigidTransform(
             [0.0, 0.0, -config.failure_backoff_distance])
         opening = new.gripper_opening
