@@ -131,7 +131,12 @@ from novaplan_drake.grounding.end_effector import (
     world_body_poses,
 )
 from novaplan_drake.grounding.errors import GroundingError
-from novaplan_drake.grounding.hand import HandFlowResult, hand_flow_poses
+from novaplan_drake.grounding.hand import (
+    HandFlowResult,
+    hand_flow_poses,
+    hand_pixel_speeds,
+    hand_rest_after,
+)
 from novaplan_drake.grounding.rigid import (
     ObjectMotionEstimate,
     homogeneous,
@@ -319,6 +324,15 @@ class FlowGroundingConfig:
     # touch is looked for in up to this many frames after it (a hand that
     # covers the object on its way moves the 2D tracks before it touches).
     hand_contact_search_frames: int = 10
+    # An object whose 2D tracks run out while it still moves (it went into
+    # a box or a hole under the hand, or the hand covers it) has not been
+    # let go where its tracks end: the interaction interval then runs on
+    # to where the hand comes to rest (its image speed below
+    # `hand_rest_speed_fraction` of its speed while carrying), the place a
+    # hand stops to let go; an object still hidden there is released
+    # there. False ends the interval with the tracks.
+    hand_follow_hidden_carry: bool = True
+    hand_rest_speed_fraction: float = 0.5
 
     # --- grasp selection
     # An object seen only from the top (a flat horizontal patch at most
@@ -442,6 +456,10 @@ class FlowGroundingConfig:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_max_gap_frames must be >= 0, "
                 f"got {self.reanchor_max_gap_frames}")
+        if not 0.0 < self.hand_rest_speed_fraction < 1.0:
+            raise ValueError(
+                f"FlowGroundingConfig.hand_rest_speed_fraction must be in "
+                f"(0, 1), got {self.hand_rest_speed_fraction}")
         for name in ("reanchor_gap_min_seen",
                      "reanchor_gap_min_area_fraction",
                      "reanchor_tail_min_valid_fraction",
@@ -2172,6 +2190,52 @@ def _contact_fingertip_hidden(result: HandFlowResult, track: HandTrack,
     return bool(masks[frame, v, u]) and not bool(track.hand_mask[frame, v, u])
 
 
+def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
+                        hand_track: HandTrack, config: FlowGroundingConfig):
+    """((onset, end), release_hidden) when the object's tracks ran out
+    while it still moved, else None (see
+    FlowGroundingConfig.hand_follow_hidden_carry).
+
+    The tracks ran out when, after the interval's end, fewer than
+    `min_visible_points` of them are visible in every frame; the object
+    was still moving when the hand was (its speed at the end at least
+    half its carrying speed, the 90th percentile over the interval). The
+    new end is the first frame of the hand's first rest after the old end
+    (where it arrived: later, its fingers open, which moves the
+    fingertips the hand flow follows);
+    `release_hidden` when the object's mask there is smaller than
+    `reanchor_tail_max_area_fraction` of its frame-0 mask (it is not in
+    view to anchor the release on).
+    """
+    onset, end = int(interval[0]), int(interval[1])
+    visible = np.asarray(visibility, dtype=bool)
+    if end >= visible.shape[0] - 1 or np.any(
+            np.count_nonzero(visible[end + 1:], axis=1)
+            >= config.min_visible_points):
+        return None
+    speeds = hand_pixel_speeds(hand_track.keypoints_px, hand_track.valid)
+    carrying = speeds[onset:end]
+    carrying = carrying[np.isfinite(carrying)]
+    if carrying.size == 0:
+        return None
+    moving_speed = float(np.percentile(carrying, 90))
+    at_end = speeds[max(end - 1, 0):end + 1]
+    at_end = at_end[np.isfinite(at_end)]
+    if moving_speed <= 0 or at_end.size == 0 or float(np.max(at_end)) < (
+            0.5 * moving_speed):
+        return None
+    rest = hand_rest_after(hand_track.keypoints_px, hand_track.valid, end,
+                           moving_speed_px=moving_speed,
+                           rest_fraction=config.hand_rest_speed_fraction)
+    if rest is None:
+        return None
+    new_end = int(rest[0])
+    area_0 = np.count_nonzero(masks[0])
+    hidden = bool(np.count_nonzero(masks[new_end])
+                  < config.reanchor_tail_max_area_fraction * area_0)
+    return (onset, new_end), hidden
+
+
 def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
                      backends, config, quality, seconds=None, tracks=None,
                      metric_depth=None):
@@ -2200,6 +2264,14 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
     quality["hand_interval"] = (
         {"source": "tracks", "onset": interval[0], "end": interval[1]}
         if interval is not None else {"source": "masks"})
+    release_hidden = False
+    if interval is not None and config.hand_follow_hidden_carry:
+        followed = follow_hidden_carry(
+            interval, tracks.visibility, masks, track, config)
+        if followed is not None:
+            interval, release_hidden = followed
+            quality["hand_interval"].update(
+                followed_hand_to=interval[1], release_hidden=release_hidden)
     # The anchors put a fingertip keypoint on the object's surface; the
     # keypoint is the finger's centre, a finger radius in front of it.
     anchor_depth = object_depth - np.float32(config.fingertip_radius_m)
@@ -2214,7 +2286,8 @@ def _hand_flow_stage(video, intrinsics, masks, object_depth, reference,
         scale_bounds=(config.hand_scale_min, config.hand_scale_max),
         max_outside_fraction=config.hand_max_outside_fraction,
         contact_search_frames=(0 if non_prehensile
-                               else config.hand_contact_search_frames))
+                               else config.hand_contact_search_frames),
+        release_hidden=release_hidden)
     quality["hand_scale_source"] = "contact"
     if (result.valid and metric_depth is not None
             and _contact_fingertip_hidden(result, track, masks)):

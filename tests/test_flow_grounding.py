@@ -25,7 +25,8 @@ from novaplan_drake.flow_grounding import (
     FlowGrounding, FlowGroundingConfig, GraspChoice, GroundingBackends,
     check_pose_sequence, count_points_in_gripper, grasp_carry_path,
     ground_reference_video, grounded_motion_from_relative_ee_transforms,
-    grounded_motion_to_relative_ee_transforms, hand_depth_scale,
+    grounded_motion_to_relative_ee_transforms, follow_hidden_carry,
+    hand_depth_scale,
     motion_interval_from_tracks,
     object_motions_to_relative_transforms, push_path,
     relative_transforms_to_object_motions, run_grounding,
@@ -608,6 +609,50 @@ def test_motion_interval_from_tracks():
     assert motion_interval_from_tracks(tracks, visible) == (4, 12)
     assert motion_interval_from_tracks(np.zeros((20, 10, 2)),
                                        visible) is None
+
+
+def _carry_into_a_box(rest_mask_pixels=0, tracks_return=False):
+    """A hand carrying an object 20 px/frame from frame 2; the object's 10
+    tracks run out at frame 7 as it goes into a box; the hand stops at
+    frame 9 and withdraws from frame 12."""
+    num_frames = 15
+    visibility = np.zeros((num_frames, 10), bool)
+    visibility[:8] = True
+    if tracks_return:
+        visibility[12:] = True
+    masks = np.zeros((num_frames, 40, 40), bool)
+    masks[:8, 10:20, 10:20] = True
+    masks[8:, 10:20, 10:10 + rest_mask_pixels // 10] = True
+    steps = [0, 0, 20, 20, 20, 20, 20, 20, 15, 2, 1, 2, 30, 30]
+    u = np.concatenate([[0.0], np.cumsum(steps)])
+    pixels = np.zeros((num_frames, 21, 2))
+    pixels[:, :, 0] = u[:, None] + np.arange(21)[None, :]
+    track = HandTrack(keypoints_C=np.ones((num_frames, 21, 3)),
+                      keypoints_px=pixels,
+                      valid=np.ones(num_frames, dtype=bool))
+    return visibility, masks, track
+
+
+def test_follow_hidden_carry_runs_to_where_the_hand_stops():
+    """The tracks end at frame 7 with the object moving: the interval
+    runs on to the hand's stop (frame 9), released hidden; an object back
+    in view there is not hidden; tracks that come back or a hand already
+    still keep the tracks' interval."""
+    config = FlowGroundingConfig()
+    visibility, masks, track = _carry_into_a_box()
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 9), True)
+    visibility, masks, track = _carry_into_a_box(rest_mask_pixels=60)
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 9), False)
+    visibility, masks, track = _carry_into_a_box(tracks_return=True)
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) is None
+    visibility, masks, track = _carry_into_a_box()
+    assert follow_hidden_carry((1, 10), visibility, masks, track,
+                               config) is None
+    with pytest.raises(ValueError, match="hand_rest_speed_fraction"):
+        FlowGroundingConfig(hand_rest_speed_fraction=0.0)
 
 
 def test_smooth_poses_keeps_curves_and_the_ends():

@@ -12,8 +12,8 @@ from novaplan_drake.grounding.hand import (
     calibrate_hand_scale, canonical_finger, check_hand_in_view,
     contact_interval_from_masks, critical_frames,
     fingertip_contact_candidates, hand_flow_poses,
-    hand_out_of_view_fractions, keep_fingertip_on_surface, palm_rotations,
-    select_contact_fingertip)
+    hand_out_of_view_fractions, hand_pixel_speeds, hand_rest_after,
+    keep_fingertip_on_surface, palm_rotations, select_contact_fingertip)
 from novaplan_drake.grounding.rigid import rotation_angle
 from novaplan_drake.types import (
     CameraIntrinsics, HandTrack, fingertip_index)
@@ -309,6 +309,60 @@ def test_onset_only_contact_is_rejected():
     assert not result.valid
     assert "no object contact at release" in result.rejection_reason
     assert "onset-only contact" in result.rejection_reason
+
+
+def test_hidden_release_runs_the_hand_flow_on_past_the_last_contact():
+    """An object that vanishes under the hand at frame 7 (into a box):
+    without release_hidden the flow ends at its last contact, with it the
+    flow runs on to the requested end with the hand, the correction
+    measured at that contact held."""
+    scene = _make_scene()
+    masks = scene.masks.copy()
+    masks[8:] = False
+    plain = hand_flow_poses(scene.hand_track, masks, scene.depths,
+                            INTRINSICS, interval=(1, 10))
+    assert plain.valid, plain.rejection_reason
+    assert plain.frame_indices[-1] == 7
+    hidden = hand_flow_poses(scene.hand_track, masks, scene.depths,
+                             INTRINSICS, interval=(1, 10),
+                             release_hidden=True)
+    assert hidden.valid, hidden.rejection_reason
+    np.testing.assert_array_equal(hidden.frame_indices, np.arange(1, 11))
+    assert hidden.quality["release_frame"] == 10
+    assert hidden.quality["release_anchor_frame"] == 7
+    np.testing.assert_allclose(hidden.X_CH[:, :3, 3],
+                               scene.keypoints_true[1:11, INDEX_TIP],
+                               atol=1e-9)
+
+
+def _resting_hand_pixels(speeds_px):
+    """21 keypoints moving together along u by the given steps."""
+    u = np.concatenate([[0.0], np.cumsum(speeds_px)])
+    pixels = np.zeros((u.size, 21, 2))
+    pixels[:, :, 0] = u[:, None] + np.arange(21)[None, :]
+    return pixels
+
+
+def test_hand_rest_is_the_first_quiet_run_after_the_start():
+    """Carry at 20 px/frame, one noisy slow step, a real stop at frame 7
+    (steps 7-9 quiet), then the retreat."""
+    speeds = [20, 20, 20, 20, 3, 20, 20, 2, 1, 2, 20, 20]
+    pixels = _resting_hand_pixels(speeds)
+    valid = np.ones(pixels.shape[0], dtype=bool)
+    np.testing.assert_allclose(hand_pixel_speeds(pixels, valid), speeds)
+    assert hand_rest_after(pixels, valid, 1, moving_speed_px=20.0) == (7, 10)
+    # Starting inside the rest gives the rest from there.
+    assert hand_rest_after(pixels, valid, 8, moving_speed_px=20.0) == (8, 10)
+    # No stop after the retreat has begun.
+    assert hand_rest_after(pixels, valid, 10, moving_speed_px=20.0) is None
+    # A frame without a hand breaks the speeds around it.
+    valid[8] = False
+    assert np.isnan(hand_pixel_speeds(pixels, valid)[[7, 8]]).all()
+    with pytest.raises(GroundingError, match="rest_fraction"):
+        hand_rest_after(pixels, valid, 0, moving_speed_px=20.0,
+                        rest_fraction=1.5)
+    with pytest.raises(GroundingError, match="moving_speed_px"):
+        hand_rest_after(pixels, valid, 0, moving_speed_px=0.0)
 
 
 def test_non_prehensile_prompted_contact_keeps_the_tip_on_the_surface():

@@ -180,6 +180,69 @@ def contact_interval_from_masks(object_masks, *,
                            float(epsilon))
 
 
+def hand_pixel_speeds(keypoints_px, valid) -> np.ndarray:
+    """Per step k (frame k to k + 1), the median over the keypoints of
+    their image displacement (px); NaN where either frame has no hand."""
+    pixels = as_float_array(keypoints_px, "HandTrack.keypoints_px")
+    present = np.asarray(valid, dtype=bool)
+    if pixels.ndim != 3 or pixels.shape[0] != present.shape[0]:
+        raise GroundingError(
+            f"HandTrack.keypoints_px shape {pixels.shape} does not match "
+            f"valid {present.shape}")
+    both = present[1:] & present[:-1]
+    steps = np.full(max(pixels.shape[0] - 1, 0), np.nan)
+    for k in np.flatnonzero(both):
+        displacement = np.linalg.norm(pixels[k + 1] - pixels[k], axis=1)
+        displacement = displacement[np.isfinite(displacement)]
+        if displacement.size:
+            steps[k] = float(np.median(displacement))
+    return steps
+
+
+def hand_rest_after(keypoints_px, valid, start_frame: int, *,
+                    moving_speed_px: float, rest_fraction: float = 0.5,
+                    min_rest_steps: int = 2):
+    """(first, last) frames of the first rest of the hand after
+    `start_frame`, or None.
+
+    The hand rests where its speed (hand_pixel_speeds, a running median of
+    three steps against the estimator's jitter) stays below
+    `rest_fraction` x `moving_speed_px` (the speed it carried the object
+    at) for at least `min_rest_steps` steps. A hand that places an object
+    and lets go stops there before it withdraws; `last` is the frame
+    before it moves off again (or the last frame of the video).
+    """
+    if moving_speed_px <= 0 or not np.isfinite(moving_speed_px):
+        raise GroundingError(f"moving_speed_px must be a positive number, "
+                             f"got {moving_speed_px}")
+    if not 0.0 < rest_fraction < 1.0:
+        raise GroundingError(f"rest_fraction must be in (0, 1), got "
+                             f"{rest_fraction}")
+    steps = hand_pixel_speeds(keypoints_px, valid)
+    num_steps = steps.shape[0]
+    smoothed = np.full(num_steps, np.nan)
+    for k in range(num_steps):
+        window = steps[max(0, k - 1):k + 2]
+        window = window[np.isfinite(window)]
+        if window.size:
+            smoothed[k] = np.median(window)
+    threshold = rest_fraction * moving_speed_px
+    with np.errstate(invalid="ignore"):
+        resting = smoothed < threshold
+    k = max(int(start_frame), 0)
+    while k < num_steps:
+        if not resting[k]:
+            k += 1
+            continue
+        first = k
+        while k < num_steps and resting[k]:
+            k += 1
+        if k - first >= min_rest_steps:
+            # Steps first..k-1 are quiet: frames first..k.
+            return first, k
+    return None
+
+
 # ---------------------------------------------------------------------------
 # Fingertip contact and scale.
 
@@ -381,8 +444,11 @@ class HandScaleCalibration:
     """The dual-anchor calibration: p_C(t) = scale * p_rel(t) + offsets[t].
 
     `offsets[t]` is the onset offset plus alpha_t * `drift`, with alpha 0
-    up to `correction_frame`, rising linearly to 1 at `release_frame`, and 1
-    after. On rejection `valid` is False and `reason` says why.
+    up to `correction_frame`, rising linearly to 1 at the release anchor's
+    frame (`release_contact.frame`), and 1 after. `release_frame`, the last
+    frame of the hand flow, is that anchor's frame, or later when the
+    object was hidden at the end (calibrate_hand_scale's
+    `release_hidden`). On rejection `valid` is False and `reason` says why.
     """
 
     valid: bool
@@ -410,6 +476,8 @@ class HandScaleCalibration:
             "onset_frame": self.onset_frame,
             "release_frame": self.release_frame,
             "correction_frame": self.correction_frame,
+            "release_anchor_frame": (None if self.release_contact is None
+                                     else int(self.release_contact.frame)),
             "release_drift_m": (None if self.drift is None
                                 else [float(x) for x in self.drift]),
         }
@@ -476,7 +544,8 @@ def calibrate_hand_scale(
         projection_radius_px: float = DEFAULT_PROJECTION_RADIUS_PX,
         scale_bounds=DEFAULT_SCALE_BOUNDS,
         release_delta_m: float = RELEASE_DELTA_M["grasp"],
-        contact_search_frames: int = 0) -> HandScaleCalibration:
+        contact_search_frames: int = 0,
+        release_hidden: bool = False) -> HandScaleCalibration:
     """Dual-anchor scale and offset of a relative-scale hand track.
 
     metric_depths: the calibrated depth of the generated video, T x H x W
@@ -494,6 +563,12 @@ def calibrate_hand_scale(
     `contact_search_frames` hand frames (before the end): a hand that
     covers the object on its way drags the 2D tracks, whose onset then
     comes before the touch.
+
+    With `release_hidden` the object is out of sight at `end_frame` (it
+    went into a box or a hole under the hand): its last contact is the
+    release anchor, as above, and the calibration runs on to the last hand
+    frame at or before `end_frame` with that anchor's correction held, the
+    hand carrying the object on where it cannot be seen.
     """
     if contact_search_frames < 0:
         raise GroundingError(f"contact_search_frames must be >= 0, got "
@@ -596,6 +671,8 @@ def calibrate_hand_scale(
     if release == correction:
         alphas = (frames >= release).astype(np.float64)
     offsets = onset_offset[np.newaxis] + alphas[:, np.newaxis] * drift
+    if release_hidden:
+        release = max(release, release_requested)
     return HandScaleCalibration(
         True, "", finger=finger, scale=scale, offsets=offsets,
         onset_frame=onset, release_frame=release,
@@ -773,7 +850,8 @@ def hand_flow_poses(
         max_outside_fraction: float = DEFAULT_MAX_OUTSIDE_FRACTION,
         critical_margin_frames: int = 2, penetration_depth: float = 0.002,
         max_snap_distance: float = 0.03,
-        contact_search_frames: int = 0) -> HandFlowResult:
+        contact_search_frames: int = 0,
+        release_hidden: bool = False) -> HandFlowResult:
     """Hand flow: metric hand-frame poses over the interaction interval.
 
     mode "grasp" or "non_prehensile" (the latter sets release_delta_m to
@@ -784,8 +862,8 @@ def hand_flow_poses(
     where a hand was detected and the palm frame is defined. Rejections
     (a result, not an exception): no contact onset, no valid fingertip or
     scale at either anchor, too much of the hand out of view in a critical
-    frame, fewer than two poses. `contact_search_frames`: see
-    calibrate_hand_scale.
+    frame, fewer than two poses. `contact_search_frames` and
+    `release_hidden`: see calibrate_hand_scale.
     """
     if mode not in RELEASE_DELTA_M:
         raise GroundingError(
@@ -817,7 +895,8 @@ def hand_flow_poses(
         selection_rule=selection_rule,
         projection_radius_px=projection_radius_px, scale_bounds=scale_bounds,
         release_delta_m=release_delta_m,
-        contact_search_frames=contact_search_frames)
+        contact_search_frames=contact_search_frames,
+        release_hidden=release_hidden)
     quality.update(calibration.summary())
     if not calibration.valid:
         return HandFlowResult.rejected(
