@@ -295,43 +295,12 @@ class AntipodalGraspProposerTest(unittest.TestCase):
         block = AntipodalGraspProposer().propose_grasps(self.block)
         self.assertFalse(any(g.metadata["split_at_gap"] for g in block))
 
-    def test_grasps_on_one_pad_row_come_last(self):
-        """On an upright 4 cm peg, 7 cm tall, a top-down grasp whose pads
-        reach past the peg's top so far that their palm-side contact row
-        (6.5 mm from the pad centre) is off it is ranked after every grasp
-        that both rows touch; with the rule off it is not flagged."""
-        cloud = cylinder_cloud(0.02, 0.07)
-        grasps = AntipodalGraspProposer().propose_grasps(
-            cloud, table_cloud(), max_grasps=300)
-        flags = [g.metadata["spans_pads"] for g in grasps]
-        self.assertTrue(any(flags) and not all(flags))
-        first_partial = flags.index(False)
-        self.assertTrue(all(not flag for flag in flags[first_partial:]))
-        top_down = [g for g in grasps
-                    if g.X_OG.rotation().matrix()[:, 2] @ DOWN > 0.99]
-        # How far below the peg's top the pad centre is.
-        depth = {id(g): 0.07 - g.X_OG.translation()[2] for g in top_down}
-        held = [depth[id(g)] for g in top_down if g.metadata["spans_pads"]]
-        hinged = [depth[id(g)] for g in top_down
-                  if not g.metadata["spans_pads"]]
-        self.assertTrue(held and hinged)
-        # (The cloud's points are 2 mm apart.)
-        self.assertGreater(min(held), 0.0065 - 0.002)
-        self.assertLess(max(hinged), 0.0065 + 0.002)
-        off = AntipodalGraspProposer(AntipodalGraspConfig(
-            min_pad_contact_half_span_m=0.0)).propose_grasps(
-                cloud, table_cloud(), max_grasps=300)
-        self.assertTrue(all(g.metadata["spans_pads"] for g in off))
-
     def test_bad_config_is_named(self):
         """A minimum width beyond the stroke is refused, naming it."""
         with self.assertRaisesRegex(ValueError, "min_width_m"):
             AntipodalGraspConfig(min_width_m=0.09)
         with self.assertRaisesRegex(ValueError, "max_split_samples"):
             AntipodalGraspConfig(max_split_samples=-1)
-        with self.assertRaisesRegex(ValueError,
-                                    "min_pad_contact_half_span_m"):
-            AntipodalGraspConfig(min_pad_contact_half_span_m=0.02)
 
 
 if __name__ == "__main__":

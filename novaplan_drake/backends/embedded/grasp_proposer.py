@@ -54,19 +54,15 @@ The algorithm:
 6. Non-maximum suppression (translation and rotation, up to the half-turn
    symmetry), best first, where grasps whose closing line passes more than
    `max_gravity_lever_m` from the object's centre (horizontally, across
-   the closing axis: the object would swing down about the pads) or whose
-   object touches a pad on one of its two contact rows only
-   (`min_pad_contact_half_span_m`: a peg held by its top few millimetres
-   turns in the fingers) come after those that hold; X_OG in the object
-   frame O (X_FO, default O = F).
+   the closing axis: the object would swing down about the pads) come
+   after all others; X_OG in the object frame O (X_FO, default O = F).
 
 Each GraspCandidate's `opening` is the width between the pads at contact;
 its metadata holds "pregrasp_opening" (the opening to approach with: the
 width plus the margins, within the stroke), "single_view", "split_at_gap"
 (a single-view contact whose far contact ends where a gap wider than a
 finger opens, e.g. behind a bar handle: both readings are tried),
-"antipodal_angle_deg" (None for single-view contacts), "scene_clearance_m",
-"gravity_lever_m", "spans_pads" (both pads touched on both contact rows)
+"antipodal_angle_deg" (None for single-view contacts), "scene_clearance_m"
 and the score's terms ("score_terms").
 
 Returns an empty list (not an error) when the cloud is too small or no
@@ -173,15 +169,6 @@ class AntipodalGraspConfig:
     # gravity, lets it swing down in the fingers. Such grasps are ranked
     # after every grasp within it (0 turns the rule off).
     max_gravity_lever_m: float = 0.006
-    # The pad grips through contact points in two rows, 6.5 mm either side
-    # of its centre (robotiq_2f85.urdf's four spheres of 1.5 mm radius): an
-    # object that touches a pad on one row only (a peg held by its top
-    # few millimetres) is held on a line, a hinge about which it turns in
-    # the fingers as the arm accelerates. A grasp whose object does not
-    # touch each pad both this far above and below the pad's centre is
-    # ranked after the grasps that do, like a long gravity lever (0 turns
-    # the rule off).
-    min_pad_contact_half_span_m: float = 0.0065
     # --- non-maximum suppression
     nms_distance_m: float = 0.01
     nms_angle_deg: float = 20.0
@@ -219,12 +206,6 @@ class AntipodalGraspConfig:
         if self.normal_neighbours < 3:
             raise ValueError(f"AntipodalGraspConfig.normal_neighbours must "
                              f"be >= 3, got {self.normal_neighbours}")
-        if not 0.0 <= self.min_pad_contact_half_span_m <= (
-                self.pad_height_m / 2.0):
-            raise ValueError(
-                f"AntipodalGraspConfig.min_pad_contact_half_span_m must be "
-                f"in [0, pad_height_m / 2], got "
-                f"{self.min_pad_contact_half_span_m}")
         for name in ("max_single_view_samples", "max_split_samples"):
             if getattr(self, name) < 0:
                 raise ValueError(f"AntipodalGraspConfig.{name} must be >= 0, "
@@ -656,9 +637,6 @@ class AntipodalGraspProposer:
             coverage = min(self._pad_coverage(footprint, side * widths[k]
                                               / 2.0)
                            for side in sides)
-            spans_pads = all(self._spans_pad(footprint, side * widths[k]
-                                             / 2.0)
-                             for side in sides)
             R_FG = rotations[k]
             terms = {
                 "antipodal": float(antipodal),
@@ -686,7 +664,6 @@ class AntipodalGraspProposer:
                 "scene_clearance_m": float(clearances[k]),
                 "gravity_lever_m": self._gravity_lever(centroid - centres[k],
                                                        R_FG[:, 1]),
-                "spans_pads": bool(spans_pads),
                 "score_terms": terms})
         return results
 
@@ -746,26 +723,13 @@ class AntipodalGraspProposer:
                          0.0) ** 2)
         return np.minimum(finger, palm).min(axis=1)
 
-    def _touching_pad(self, points_G: np.ndarray, face_y: float):
-        return points_G[
-            (np.abs(points_G[:, 1] - face_y) <= self.config.contact_tolerance_m)
-            & (np.abs(points_G[:, 0]) <= self.config.pad_width_m / 2.0)
-            & (np.abs(points_G[:, 2]) <= self.config.pad_height_m / 2.0)]
-
-    def _spans_pad(self, points_G: np.ndarray, face_y: float) -> bool:
-        """Whether the object touches the pad at face_y both
-        min_pad_contact_half_span_m above and below its centre."""
-        half_span = self.config.min_pad_contact_half_span_m
-        if half_span <= 0.0:
-            return True
-        z = self._touching_pad(points_G, face_y)[:, 2]
-        return bool(z.size and z.min() <= -half_span
-                    and z.max() >= half_span)
-
     def _pad_coverage(self, points_G: np.ndarray, face_y: float) -> float:
         """Share of a pad's grid cells that touch the object at face_y."""
         config = self.config
-        touching = self._touching_pad(points_G, face_y)
+        touching = points_G[
+            (np.abs(points_G[:, 1] - face_y) <= config.contact_tolerance_m)
+            & (np.abs(points_G[:, 0]) <= config.pad_width_m / 2.0)
+            & (np.abs(points_G[:, 2]) <= config.pad_height_m / 2.0)]
         if touching.shape[0] == 0:
             return 0.0
         u = (touching[:, 0] / config.pad_width_m + 0.5) * _PAD_GRID
@@ -789,11 +753,8 @@ class AntipodalGraspProposer:
     def _non_maximum_suppression(self, candidates, max_grasps: int):
         config = self.config
         limit = config.max_gravity_lever_m
-        # Grasps that would turn in the fingers (a long gravity lever, a
-        # pad touched on one contact row) come after those that hold.
         ordered = sorted(candidates, key=lambda c: (
-            int(limit > 0 and c["gravity_lever_m"] > limit)
-            + int(not c["spans_pads"]), -c["score"]))
+            limit > 0 and c["gravity_lever_m"] > limit, -c["score"]))
         kept = []
         max_angle = math.radians(config.nms_angle_deg)
         for candidate in ordered:
