@@ -352,3 +352,85 @@ def test_the_drawer_to_open_is_seen_and_done_once_opened():
     assert (step.verb, step.track_object) == ("open", "drawer_right")
     assert vlm.task_complete(task.instruction, observation,
                              history=[step]).complete
+
+
+# ----- a block put into the closed shape-sorter box -----------------------
+
+INSERT = "Insert the yellow block into the purple box."
+BOX_XY, BOX_YAW = (0.60, 0.07), -14.0
+BLOCK_HALF = 0.0254
+
+
+def box_scene(block_local_xyz, block_yaw_deg=0.0):
+    """The box and the yellow block at (x, y, z) in the box's frame."""
+    c, s = np.cos(np.radians(BOX_YAW)), np.sin(np.radians(BOX_YAW))
+    x, y, z = block_local_xyz
+    xyz = (BOX_XY[0] + c * x - s * y, BOX_XY[1] + s * x + c * y, z)
+    return render([("box_purple", (*BOX_XY, 0.0), BOX_YAW),
+                   ("block_yellow", xyz, BOX_YAW + block_yaw_deg)])
+
+
+@pytest.fixture(scope="module")
+def box_scenes():
+    return {
+        "start": render([("box_purple", (*BOX_XY, 0.0), BOX_YAW),
+                         ("block_yellow", (0.42, -0.18, BLOCK_HALF), 20.0)]),
+        "inside": box_scene((0.0, 0.0, 0.005 + BLOCK_HALF)),
+        # Off the opening and turned: the lid hides it whole.
+        "inside_hidden": box_scene((0.03, -0.02, 0.005 + BLOCK_HALF), 20.0),
+        "on_lid": box_scene((0.005, 0.0, 0.09 + BLOCK_HALF), 5.0),
+        # On the table behind the box (the camera looks from +x): a sliver
+        # of its top shows over the box, as a block inside it shows
+        # through the opening.
+        "behind": box_scene((-0.105, 0.0, BLOCK_HALF)),
+    }
+
+
+def _verify_insert(vlm, scenes, current):
+    vlm.task_structure(INSERT, scenes["start"])
+    return vlm.transition_verification(
+        parse_instruction(INSERT).action, scenes["start"], scenes[current],
+        scenes["inside"].rgb)
+
+
+class TestIntoTheClosedBox:
+    def test_a_block_seen_through_the_opening_is_in_the_box(self, box_scenes):
+        vlm = EmbeddedVlm()
+        vlm.task_structure(INSERT, box_scenes["start"])
+        scene = vlm.perceive(box_scenes["inside"])
+        block = scene.get("block_yellow")
+        # Only a sliver of its top face shows; the silhouette fit alone put
+        # it 4 cm off, on the table.
+        assert block.visible_fraction < 0.2
+        assert (block.support, block.relation) == ("box_purple", "in")
+        assert "box_purple" in block.occluded_by
+        assert np.linalg.norm(block.xy - BOX_XY) < 0.03
+        assert vlm.task_complete(INSERT, box_scenes["inside"],
+                                 history=[]).complete
+        for name in ("on_lid", "behind"):
+            other = vlm.perceive(box_scenes[name]).get("block_yellow")
+            assert other.support != "box_purple", name
+
+    def test_in_the_box_seen_or_hidden_succeeds(self, box_scenes):
+        seen = _verify_insert(EmbeddedVlm(), box_scenes, "inside")
+        assert seen.success and "through the opening" in seen.reason
+        hidden = _verify_insert(EmbeddedVlm(), box_scenes, "inside_hidden")
+        assert hidden.success and "no longer in view" in hidden.reason
+
+    def test_on_the_lid_or_behind_the_box_fails(self, box_scenes):
+        on_lid = _verify_insert(EmbeddedVlm(), box_scenes, "on_lid")
+        assert not on_lid.success
+        assert "top, not in it" in on_lid.reason, on_lid.reason
+        behind = _verify_insert(EmbeddedVlm(), box_scenes, "behind")
+        assert not behind.success
+        assert behind.failure_mode == FailureMode.OTHER
+        assert "not in the purple box" in behind.reason, behind.reason
+
+    def test_the_recovery_grasps_again(self, box_scenes):
+        vlm = EmbeddedVlm()
+        verdict = _verify_insert(vlm, box_scenes, "on_lid")
+        choice = vlm.recovery_policy(
+            INSERT, parse_instruction(INSERT).action, box_scenes["on_lid"],
+            box_scenes["inside"].rgb, verdict)
+        assert choice.mode == RecoveryMode.GRASP
+        assert "opening" in choice.reason

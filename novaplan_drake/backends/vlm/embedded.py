@@ -43,6 +43,15 @@ non-prehensile poke (one fingertip, contact pixel on the object's side
 opposite the correction); dropped, slipped or far off -> grasp recovery;
 no change -> retry; wrong object or what it cannot see -> replan.
 
+A block put into a closed container (the shape-sorter box) is judged by
+the relation the post-execution image shows, read with depth: in it when
+its top is seen through the opening, below the box's top and inside its
+footprint, or when it is no longer in view at all (the box hides what is
+in it); not in it when it rests on the lid, stands caught in the opening
+or lies elsewhere. The target image does not take part: a video frame has
+no depth, and the sliver of a block inside the box that it shows fits
+centimetres off, on the table. Its recovery is always a new grasp.
+
 NovaFlow's objects (mugs, racks, cups, saucers, boxes, cans, the plant)
 have no box model in the reasoner's catalogue: the ones an instruction or
 action names are perceived whole (scene_graph `named`), and a step that
@@ -97,6 +106,7 @@ from novaplan_drake.backends.vlm.rollout_analysis import (
     judge_rollout,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
+    CLOSED_CONTAINER_NOUNS,
     OBJECT_KIND,
     PALETTE,
     CameraModel,
@@ -130,6 +140,28 @@ from novaplan_drake.types import (
 
 BACKEND_NAME = "embedded"
 _RELATION_WORDS = {"hang": "hangs on", "pick_place": "rests on"}
+
+
+def _closed_container(action, scene):
+    """The closed container (CLOSED_CONTAINER_NOUNS) the action puts its
+    block into, as perceived with depth in `scene`; None otherwise."""
+    if action.relation not in ("in", "inside") or not action.target or \
+            not scene.has_depth:
+        return None
+    container = scene.get(action.target)
+    if container is None or container.kind != OBJECT_KIND or \
+            action.target.split("_")[0] not in CLOSED_CONTAINER_NOUNS or \
+            not np.all(np.isfinite(container.position_W)) or \
+            not np.all(np.isfinite(container.size)) or \
+            not np.isfinite(container.yaw):
+        return None
+    return container
+
+
+def _container_local_xy(container, xy):
+    c, s = math.cos(container.yaw), math.sin(container.yaw)
+    d = np.asarray(xy, dtype=float) - container.xy
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
 MODEL_NAME = "novaplan_drake-embedded-geometric-reasoner"
 
 
@@ -607,6 +639,9 @@ class EmbeddedVlm:
         if any(o is not None and o.kind == OBJECT_KIND
                for o in (before, after, aim)):
             return self._verify_by_image(action, s0, s1, s2)
+        closed = _closed_container(action, s1)
+        if closed is not None:
+            return self._verify_into_closed(action, s0, s1, closed)
         if after is None:
             return (False, FailureMode.SLIPPAGE,
                     f"the {name} is not in view after the step (dropped or "
@@ -721,6 +756,56 @@ class EmbeddedVlm:
                     f"the {name} is near the goal but offset: {where}")
         return (False, FailureMode.OTHER,
                 f"the {name} was put elsewhere: {where}")
+
+    def _verify_into_closed(self, action, s0, s1, container):
+        """(success, FailureMode, reason) for a block put into a closed
+        container (the shape-sorter box): the relation the post-execution
+        image shows decides, as for a bin. The target image cannot: a
+        video frame has no depth, and a block inside the box shows at most
+        a sliver through the lid's opening, which a silhouette fit places
+        centimetres off and on the table, wherever the block really is (a
+        block behind the box, or caught in the opening, matched it)."""
+        c = self._config
+        track = action.track_object
+        name = display_name(track)
+        box = display_name(container.name)
+        before, after = s0.get(track), s1.get(track)
+        if after is None:
+            if before is None:
+                return (False, FailureMode.OTHER,
+                        f"the {name} is in neither the start nor the "
+                        f"post-execution image")
+            # Seen before, hidden now, and the box hides what is in it:
+            # the reading the task's completion makes too (task_state).
+            return (True, FailureMode.NONE,
+                    f"the {name} is no longer in view: it went into the "
+                    f"{box}, which hides what is inside it")
+        if after.support == container.name and after.relation == "in":
+            return (True, FailureMode.NONE,
+                    f"the {name} is in the {box}: its top is seen "
+                    f"{100 * (container.top_z - after.top_z):.1f} cm below "
+                    f"the {box}'s top, through the opening")
+        local = _container_local_xy(container, after.xy)
+        over = bool(np.all(np.abs(local) <= container.size[:2] / 2))
+        on_top = abs(after.bottom_z - container.top_z) <= \
+            c.height_tolerance_m
+        resting = (f"resting {after.relation} {display_name(after.support)}"
+                   if after.relation else "with no support seen")
+        if over and on_top:
+            return (False, FailureMode.OTHER,
+                    f"the {name} rests on the {box}'s top, not in it "
+                    f"({1000 * float(np.linalg.norm(local)):.0f} mm from "
+                    f"its centre)")
+        if over:
+            return (False, FailureMode.OTHER,
+                    f"the {name} is over the {box} but not in it: its top "
+                    f"is {100 * (after.top_z - container.top_z):+.1f} cm "
+                    f"from the {box}'s top (caught in the opening or "
+                    f"held), {resting}")
+        return (False, FailureMode.OTHER,
+                f"the {name} is not in the {box}: "
+                f"{1000 * float(np.linalg.norm(after.xy - container.xy)):.0f}"
+                f" mm from its centre, {resting}")
 
     def _verify_by_image(self, action, s0, s1, s2):
         """(success, FailureMode, reason) for one of NovaFlow's objects:
@@ -911,6 +996,15 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
+        closed = _closed_container(action, now)
+        if closed is not None:
+            return {"mode": RecoveryMode.GRASP,
+                    "action": self._fresh_grasp_text(action, previous),
+                    "summary": verdict.reason or "the step failed",
+                    "why": f"the {name} goes into the "
+                           f"{display_name(closed.name)} only through its "
+                           f"opening, from above: a poke on the table or the "
+                           f"lid cannot put it in, so it is grasped again"}
         if obj.kind == OBJECT_KIND:
             return {"mode": RecoveryMode.GRASP,
                     "action": self._fresh_grasp_text(action, previous),

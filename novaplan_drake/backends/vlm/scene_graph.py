@@ -48,7 +48,9 @@ Perception, per image:
    are perceived whole: the largest region of each colour (with its
    fragments), posed with depth by its lifted points (footprint centre,
    2nd-98th height percentiles), resting on the table or on another
-   object whose top is at its bottom; without depth only the mask.
+   object whose top is at its bottom; without depth only the mask. With
+   depth, a block whose visible top is below a closed box's top, inside
+   its footprint, is `in` the box (seen through the lid's opening).
 6. Visibility. `visible_fraction` is the observed area over the area of
    the fitted silhouette; `occluded_by` names the objects (or "hand") that
    cover the missing part; `truncated` marks masks cut by the image border.
@@ -110,6 +112,10 @@ UNCOLOURED_APPEARANCE = {"plant": ("green", "orange")}
 # their colours.
 DRAWER_APPEARANCE = {"drawer_left": ("purple",), "drawer_right": ("green",)}
 OBJECT_KIND = "object"
+# NovaFlow's objects that hold what is put into them under a lid (the
+# shape-sorter box): a block in one is seen, if at all, through the
+# opening, below the container's top (`_with_container_relations`).
+CLOSED_CONTAINER_NOUNS = ("box",)
 
 
 def named_object_colours(names, *, drawers: bool = False) -> dict:
@@ -618,6 +624,10 @@ class PerceptionConfig:
     # Without depth: the bonus a hypothesis gets for resting on an object
     # under it (stacks are the common reading of such an image).
     object_support_bonus: float = 0.05
+    # A block whose depth top is at least this far below the measured top
+    # of a closed container (CLOSED_CONTAINER_NOUNS) and whose top face
+    # lies inside its footprint is in it, seen through the opening (m).
+    container_below_top: float = 0.01
 
 
 def _bin_size(config) -> np.ndarray:
@@ -767,6 +777,7 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
                 if inner is not None and inner.name not in objects:
                     objects[inner.name] = inner
     block_candidates = [c for c in candidates if c.kind == "block"]
+    block_points = {}  # block name -> its lifted points (with depth)
     if use_depth:
         # Lowest first, so supports are known before what rests on them.
         for candidate in block_candidates:
@@ -778,6 +789,8 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
             found = _fit_block_depth(candidate, context, objects, config)
             if found is not None:
                 objects[found.name] = found
+                if candidate.points is not None and len(candidate.points):
+                    block_points[found.name] = candidate.points
     else:
         objects.update(_fit_blocks_2d(block_candidates, context, objects,
                                       prior, config))
@@ -786,6 +799,7 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
         objects = _refine_by_depth_order(objects, context)
     objects = _with_relations(objects, config)
     objects = _with_named_relations(objects, config)
+    objects = _with_container_relations(objects, block_points, config)
     return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
                       image_size=(width, height), masks=object_masks,
                       hand_mask=hand, has_depth=use_depth)
@@ -1327,6 +1341,49 @@ def _with_named_relations(objects: dict, config) -> dict:
                 support].kind == "bin" else "on"
             result[name] = dc.replace(obj, support=support,
                                       relation=relation)
+    return result
+
+
+def _with_container_relations(objects: dict, block_points: dict,
+                              config) -> dict:
+    """Blocks `in` a closed container (CLOSED_CONTAINER_NOUNS), from depth.
+
+    A block inside the shape-sorter box shows at most its top face through
+    the lid's opening: a silhouette fit of the whole cube to that sliver,
+    with the box not among the occluders, lands centimetres off, and its
+    height snaps to the table. Depth tells it apart: the visible points'
+    top is below the container's measured top and their top face lies in
+    its footprint. Such a block is posed from that top face (the median of
+    the points within 1 cm of the top; the bottom one block lower) and is
+    `in` the container, hidden by it. A block on the lid stands above the
+    top, one behind the container stands outside its footprint."""
+    containers = [o for o in objects.values()
+                  if o.kind == OBJECT_KIND
+                  and o.name.split("_")[0] in CLOSED_CONTAINER_NOUNS
+                  and np.all(np.isfinite(o.position_W))
+                  and np.all(np.isfinite(o.size)) and np.isfinite(o.yaw)]
+    if not containers:
+        return objects
+    result = dict(objects)
+    for name, points in block_points.items():
+        block = objects.get(name)
+        if block is None or block.kind != "block" or len(points) < 6:
+            continue
+        top = float(np.percentile(points[:, 2], 90))
+        face = points[points[:, 2] > top - 0.01]
+        xy = np.median(face[:, :2], axis=0)
+        for container in containers:
+            if top > container.top_z - config.container_below_top or \
+                    not _footprint_contains(container, xy):
+                continue
+            result[name] = dc.replace(
+                block, position_W=np.array([
+                    xy[0], xy[1], top - config.block_size / 2]),
+                support=container.name, relation="in",
+                occluded_by=tuple(dict.fromkeys(
+                    (container.name,) + tuple(block.occluded_by))),
+                measured_top_z=top)
+            break
     return result
 
 
