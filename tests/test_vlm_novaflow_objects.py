@@ -13,7 +13,8 @@ from dataclasses import replace as dc_replace
 
 import numpy as np
 import pytest
-from station_scenes import render
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from station_scenes import render, render_task
 
 from novaplan_drake.backends.vlm import EmbeddedVlm, validate_reply
 from novaplan_drake.backends.vlm.instructions import (
@@ -73,8 +74,10 @@ def test_other_wordings_of_the_pour_and_the_hang():
 
 def test_named_colours_leave_blocks_and_bins_alone():
     assert named_object_colours(["mug_red", "block_red", "bin_blue",
-                                 "plant", "peg_yellow"]) == {
-        "mug_red": ("red",), "plant": ("green", "orange")}
+                                 "plant", "peg_yellow", "board_red",
+                                 "widget_red"]) == {
+        "mug_red": ("red",), "plant": ("green", "orange"),
+        "peg_yellow": ("yellow",), "board_red": ("red",)}
 
 
 @pytest.fixture(scope="module")
@@ -434,3 +437,106 @@ class TestIntoTheClosedBox:
             box_scenes["inside"].rgb, verdict)
         assert choice.mode == RecoveryMode.GRASP
         assert "opening" in choice.reason
+
+
+# ----- a peg inserted into the assembly's board ---------------------------
+
+def _peg_poses():
+    from novaplan_drake.tasks.assembly import (
+        BOARD_X_W,
+        HOLE_IN_BOARD,
+        JAMMED_X_HP,
+    )
+    X_WH = BOARD_X_W @ RigidTransform(HOLE_IN_BOARD["peg_yellow"])
+    board_top, radius = 0.035, 0.0198
+    return {
+        "inserted": X_WH,
+        "half": X_WH @ RigidTransform([0.0, 0.0, 0.015]),
+        "on_board": RigidTransform([0.60, 0.04, board_top]),
+        "lying": RigidTransform(RollPitchYaw(0.0, np.pi / 2, 0.0),
+                                [0.57, 0.08, board_top + radius]),
+        "jammed": X_WH @ RigidTransform(RotationMatrix.MakeZRotation(0.7))
+        @ JAMMED_X_HP,
+    }
+
+
+@pytest.fixture(scope="module")
+def peg_scenes():
+    task = get_task("assembly")
+    scenes = {"start": render_task(task, {})}
+    for name, X_WP in _peg_poses().items():
+        scenes[name] = render_task(task, {"peg_yellow": X_WP})
+    return task, scenes
+
+
+def _verify_peg(vlm, task, scenes, current, start="start"):
+    vlm.task_structure(task.instruction, scenes[start])
+    return vlm.transition_verification(task.oracle_plan(0)[0], scenes[start],
+                                       scenes[current],
+                                       scenes["inserted"].rgb)
+
+
+class TestIntoTheBoard:
+    def test_the_board_and_the_pegs_are_seen_under_their_names(
+            self, peg_scenes):
+        task, scenes = peg_scenes
+        vlm = EmbeddedVlm()
+        vlm.task_structure(task.instruction, scenes["start"])
+        scene = vlm.perceive(scenes["start"])
+        # Not a red bin and three blocks, as before pegs were named.
+        assert set(scene.names()) == {"board_red", "peg_yellow", "peg_blue",
+                                      "peg_green"}
+        for peg in task.order:
+            obj = scene.get(peg)
+            assert obj.kind == OBJECT_KIND and obj.support == "table"
+            # Upright: taller (70 mm) than its footprint is long.
+            assert obj.size[2] > np.max(obj.size[:2])
+        assert scene.get("board_red").kind == OBJECT_KIND
+        # The rollout judge finds the peg too (it rejected every assembly
+        # video, "not in view", before): a still video just does not move it.
+        from novaplan_drake.backends.vlm.rollout_analysis import judge_rollout
+        frames = np.stack([scenes["start"].rgb] * 3)
+        verdict = judge_rollout(frames, scene, task.oracle_plan(0)[0])
+        assert "does not move" in verdict.reason, verdict.reason
+
+    def test_a_peg_in_its_hole_is_inserted(self, peg_scenes):
+        task, scenes = peg_scenes
+        verdict = _verify_peg(EmbeddedVlm(), task, scenes, "inserted")
+        assert verdict.success, verdict.reason
+        assert "in the red board" in verdict.reason
+
+    def test_half_in_jammed_on_top_or_lying_is_not(self, peg_scenes):
+        # All four overlap the imagined peg in the board; all but the one on
+        # the board's top passed the silhouette comparison before.
+        task, scenes = peg_scenes
+        expected = {"half": (FailureMode.MISALIGNMENT, "part way"),
+                    "jammed": (FailureMode.MISALIGNMENT, "part way"),
+                    "on_board": (FailureMode.MISALIGNMENT, "not in a hole"),
+                    "lying": (FailureMode.SLIPPAGE, "lies on its side")}
+        for name, (mode, words) in expected.items():
+            verdict = _verify_peg(EmbeddedVlm(), task, scenes, name)
+            assert not verdict.success, name
+            assert verdict.failure_mode == mode, (name, verdict.reason)
+            assert words in verdict.reason, (name, verdict.reason)
+
+    def test_a_peg_that_never_stood_is_judged_by_its_set(self, peg_scenes):
+        # The recovery variant: the yellow peg starts jammed, so only the
+        # other pegs, standing on the table, tell how long a peg is.
+        task, scenes = peg_scenes
+        vlm = EmbeddedVlm()
+        done = _verify_peg(vlm, task, scenes, "inserted", start="jammed")
+        assert done.success, done.reason
+        stuck = _verify_peg(EmbeddedVlm(), task, scenes, "jammed",
+                            start="jammed")
+        assert not stuck.success
+        assert stuck.failure_mode == FailureMode.NO_CHANGE, stuck.reason
+
+    def test_the_recovery_grasps_again(self, peg_scenes):
+        task, scenes = peg_scenes
+        vlm = EmbeddedVlm()
+        verdict = _verify_peg(vlm, task, scenes, "lying")
+        choice = vlm.recovery_policy(task.instruction, task.oracle_plan(0)[0],
+                                     scenes["lying"], scenes["inserted"].rgb,
+                                     verdict)
+        assert choice.mode == RecoveryMode.GRASP
+        assert "upright" in choice.reason

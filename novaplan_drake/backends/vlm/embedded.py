@@ -52,6 +52,16 @@ or lies elsewhere. The target image does not take part: a video frame has
 no depth, and the sliver of a block inside the box that it shows fits
 centimetres off, on the table. Its recovery is always a new grasp.
 
+A part inserted into a board (the assembly's pegs) is judged with depth
+too: in when it stands upright over the board (its footprint short against
+its height) and its top is at least `insert_min_depth_m` lower than it
+would be standing on the board's top, the height it showed standing on the
+table telling how much lower (for a part that never stood, the tallest of
+its set). Half in, jammed in a hole's mouth, standing on the board or lying
+on it fail, and a new grasp is the recovery. The target image cannot tell
+these apart: a peg lying over its hole or jammed in it overlaps the
+imagined one as well as one that is in.
+
 NovaFlow's objects (mugs, racks, cups, saucers, boxes, cans, the plant)
 have no box model in the reasoner's catalogue: the ones an instruction or
 action names are perceived whole (scene_graph `named`), and a step that
@@ -109,11 +119,13 @@ from novaplan_drake.backends.vlm.scene_graph import (
     CLOSED_CONTAINER_NOUNS,
     OBJECT_KIND,
     PALETTE,
+    TABLE_Z,
     CameraModel,
     PerceptionConfig,
     PerceptionError,
     SceneGraph,
     compare_masks,
+    footprint_contains,
     named_object_colours,
     perceive,
 )
@@ -156,6 +168,56 @@ def _closed_container(action, scene):
             not np.isfinite(container.yaw):
         return None
     return container
+
+
+# Receptacles a part is inserted into (the assembly's board): a part in
+# one is judged by how deep it went, from depth (`_verify_into_board`).
+INSERT_RECEPTACLE_NOUNS = ("board",)
+
+
+def _insert_receptacle(action, scene):
+    """The board an "insert" puts its part into, perceived with depth in
+    `scene`; None otherwise."""
+    if action.verb != "insert" or not action.target or not scene.has_depth \
+            or action.target.split("_")[0] not in INSERT_RECEPTACLE_NOUNS:
+        return None
+    board = scene.get(action.target)
+    if board is None or board.kind != OBJECT_KIND or not board.from_depth \
+            or not np.all(np.isfinite(board.position_W)) \
+            or not np.all(np.isfinite(board.size)) \
+            or not np.isfinite(board.yaw):
+        return None
+    return board
+
+
+def _stands_on_table(obj) -> bool:
+    """Upright on the table, measured with depth: taller than its
+    footprint is long (a peg lying down is the other way round)."""
+    return (obj is not None and obj.from_depth and obj.support == "table"
+            and np.all(np.isfinite(obj.size))
+            and obj.size[2] > float(np.max(obj.size[:2])))
+
+
+def _only_a_grasp_recovers(action, scene, obj) -> str | None:
+    """Why only a new grasp can recover the step (no poke), or None: a part
+    for a board or a closed container goes in only from above, and
+    NovaFlow's objects have no box model to aim a poke at."""
+    name = display_name(action.track_object)
+    board = _insert_receptacle(action, scene)
+    if board is not None:
+        return (f"the {name} goes into the {display_name(board.name)} only "
+                f"upright and straight down into its hole: one lying down, "
+                f"standing beside the hole or caught in its mouth is lifted "
+                f"out and grasped again")
+    closed = _closed_container(action, scene)
+    if closed is not None:
+        return (f"the {name} goes into the {display_name(closed.name)} only "
+                f"through its opening, from above: a poke on the table or "
+                f"the lid cannot put it in, so it is grasped again")
+    if obj.kind == OBJECT_KIND:
+        return (f"the {name} is not where the target image shows it; it has "
+                f"no box model to aim a poke at, so it is grasped again")
+    return None
 
 
 def _container_local_xy(container, xy):
@@ -213,6 +275,16 @@ class EmbeddedVlmConfig:
     # call a drawer open at 8 cm of its 13 cm travel. (At 6 cm a video that
     # pulled it 7.6 cm, measured 7.0, passed: open_drawer seed 3.)
     slide_min_m: float = 0.08
+    # A part is inserted into a board (the assembly) when its top is at
+    # least this much lower than it would be standing on the board's top,
+    # from the height it showed standing on the table (m; the holes are
+    # 30 mm deep, the task wants the part within 5 mm of the floor; a part
+    # half in measured 18 mm, one fully in 33 mm) ...
+    insert_min_depth_m: float = 0.024
+    # ... and it stands upright: its footprint at most this fraction of
+    # that height (a peg lying on the board shows its length, ~1.0; one
+    # upright 0.55-0.65, tilted 18 degrees in a hole's mouth 0.62).
+    insert_max_footprint_fraction: float = 0.8
 
     def validate(self) -> None:
         checks = [
@@ -237,6 +309,12 @@ class EmbeddedVlmConfig:
              f"got {self.tight_bin_colours}"),
             (self.slide_min_m > 0, f"slide_min_m must be > 0, got "
                                    f"{self.slide_min_m}"),
+            (self.insert_min_depth_m > 0, f"insert_min_depth_m must be "
+                                          f"> 0, got "
+                                          f"{self.insert_min_depth_m}"),
+            (0.0 < self.insert_max_footprint_fraction,
+             f"insert_max_footprint_fraction must be > 0, got "
+             f"{self.insert_max_footprint_fraction}"),
             (0.0 <= self.generic_min_overlap <= 1.0,
              f"generic_min_overlap must be in [0, 1], got "
              f"{self.generic_min_overlap}"),
@@ -285,6 +363,10 @@ class EmbeddedVlm:
         # from there, so a retry that pulls the rest of the way counts
         # (the conversation's earlier images, as a real model has them).
         self._slide_origins: dict = {}
+        # The height above the table each part showed standing upright on
+        # it (name -> m, from depth): how deep an insertion went is judged
+        # against it (the images seen so far, as a real model has them).
+        self._standing_heights: dict = {}
         self._calls = dict.fromkeys(CONTRACT_NAMES, 0)
         self._last_replies = {}
 
@@ -361,7 +443,8 @@ class EmbeddedVlm:
             task = parse_instruction(goal)
         except InstructionParseError as error:
             raise VlmCallError(contract, str(error), attempts=1) from None
-        self._note_names(*task.objects)
+        # An assembly's receptacle (the board) is seen as well as its parts.
+        self._note_names(*task.objects, getattr(task, "receptacle", None))
         if isinstance(task, (SingleActionTask, SearchTask)):
             # The drawers are objects to see when the task opens them, but
             # for one whose front has the colour of a block the task
@@ -636,6 +719,9 @@ class EmbeddedVlm:
         track = action.track_object
         name = display_name(track)
         before, after, aim = s0.get(track), s1.get(track), s2.get(track)
+        board = _insert_receptacle(action, s1)
+        if board is not None:
+            return self._verify_into_board(action, s0, s1, s2, board)
         if any(o is not None and o.kind == OBJECT_KIND
                for o in (before, after, aim)):
             return self._verify_by_image(action, s0, s1, s2)
@@ -806,6 +892,89 @@ class EmbeddedVlm:
                 f"the {name} is not in the {box}: "
                 f"{1000 * float(np.linalg.norm(after.xy - container.xy)):.0f}"
                 f" mm from its centre, {resting}")
+
+    def _standing_height(self, name, *scenes):
+        """The height `name` showed standing on the table, noting every part
+        of its noun that stands in `scenes`; else the tallest noted of its
+        noun (parts of one set share a length: the jammed peg of the
+        recovery variant never stood); None when none was seen."""
+        noun = name.split("_")[0]
+        for scene in scenes:
+            for other in scene.names():
+                obj = scene.get(other)
+                if other.split("_")[0] == noun and _stands_on_table(obj):
+                    self._standing_heights[other] = max(
+                        self._standing_heights.get(other, 0.0),
+                        float(obj.top_z - TABLE_Z))
+        if name in self._standing_heights:
+            return self._standing_heights[name]
+        same = [h for n, h in self._standing_heights.items()
+                if n.split("_")[0] == noun]
+        return max(same) if same else None
+
+    def _verify_into_board(self, action, s0, s1, s2, board):
+        """(success, FailureMode, reason) for a part inserted into a board,
+        from depth: in when it stands upright over the board with its top
+        at least `insert_min_depth_m` lower than it would be standing on
+        the board's top (the height it showed standing on the table tells
+        how much lower). The target image cannot tell: a video frame has
+        no depth, and a peg half in, jammed in the hole's mouth or lying
+        across its hole overlaps the imagined one about as well as one that
+        is in (all three passed the silhouette comparison)."""
+        c = self._config
+        track = action.track_object
+        name = display_name(track)
+        where = display_name(board.name)
+        before, after = s0.get(track), s1.get(track)
+        if after is None:
+            return (False, FailureMode.SLIPPAGE,
+                    f"the {name} is not in view after the step (dropped or "
+                    f"hidden)")
+        if not after.from_depth:
+            return self._verify_by_image(action, s0, s1, s2)
+        standing = self._standing_height(track, s0, s1)
+        over = footprint_contains(board, after.xy)
+        length = float(np.max(after.size[:2]))
+        moved = None
+        if before is not None and before.from_depth:
+            moved = float(np.linalg.norm(after.position_W
+                                         - before.position_W))
+        if standing is None:
+            return (False, FailureMode.OTHER,
+                    f"the {name} was never seen standing on the table, so "
+                    f"how deep it went into the {where} cannot be told")
+        sunk = standing - float(after.top_z - board.top_z)
+        upright = length <= c.insert_max_footprint_fraction * standing
+        facts = (f"its top is {1000 * (after.top_z - board.top_z):.0f} mm "
+                 f"above the {where}'s top, {1000 * sunk:.0f} mm lower than "
+                 f"standing on it; its footprint is {1000 * length:.0f} mm "
+                 f"long against {1000 * standing:.0f} mm of height")
+        if over and upright and sunk >= c.insert_min_depth_m:
+            return (True, FailureMode.NONE,
+                    f"the {name} is in the {where}: {facts}")
+        if moved is not None and moved < c.no_change_m:
+            return (False, FailureMode.NO_CHANGE,
+                    f"the {name} did not move ({1000 * moved:.0f} mm from "
+                    f"the start image): {facts}")
+        if not upright:
+            return (False, FailureMode.SLIPPAGE,
+                    f"the {name} lies on its side "
+                    f"{'on the ' + where if over else 'off the ' + where}: "
+                    f"{facts}")
+        if not over:
+            return (False, FailureMode.OTHER,
+                    f"the {name} is not on the {where}: "
+                    f"{1000 * float(np.linalg.norm(after.xy - board.xy)):.0f}"
+                    f" mm from its centre, resting "
+                    f"{after.relation or 'on nothing seen'} "
+                    f"{display_name(after.support)}")
+        if sunk > 0.25 * c.insert_min_depth_m:
+            return (False, FailureMode.MISALIGNMENT,
+                    f"the {name} is only part way into the {where} (caught "
+                    f"in a hole's mouth): {facts}")
+        return (False, FailureMode.MISALIGNMENT,
+                f"the {name} stands on the {where}'s top, not in a hole: "
+                f"{facts}")
 
     def _verify_by_image(self, action, s0, s1, s2):
         """(success, FailureMode, reason) for one of NovaFlow's objects:
@@ -996,22 +1165,12 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
-        closed = _closed_container(action, now)
-        if closed is not None:
+        why = _only_a_grasp_recovers(action, now, obj)
+        if why is not None:
             return {"mode": RecoveryMode.GRASP,
                     "action": self._fresh_grasp_text(action, previous),
                     "summary": verdict.reason or "the step failed",
-                    "why": f"the {name} goes into the "
-                           f"{display_name(closed.name)} only through its "
-                           f"opening, from above: a poke on the table or the "
-                           f"lid cannot put it in, so it is grasped again"}
-        if obj.kind == OBJECT_KIND:
-            return {"mode": RecoveryMode.GRASP,
-                    "action": self._fresh_grasp_text(action, previous),
-                    "summary": verdict.reason or "the step failed",
-                    "why": f"the {name} is not where the target image shows "
-                           f"it; it has no box model to aim a poke at, so "
-                           f"it is grasped again"}
+                    "why": why}
         centred = _centred_on_block(action, now)
         if centred is not None:
             aim_xy, aim_bottom = centred

@@ -99,12 +99,16 @@ SUPPORT_TABLE = "table"
 SUPPORT_UNKNOWN = "unknown"
 
 # NovaFlow's objects (models/author_models.py: mugs, racks, cups, saucers,
-# shape-sorter boxes, watering cans, the potted plant). The reasoner is told
-# their nouns, and the plant's look (its name carries no colour); it has no
-# box model of them, so an instruction's named object is perceived whole:
-# its colour pixels, and with depth its lifted points (`perceive`'s
-# `named`).
-OBJECT_NOUNS = ("mug", "rack", "cup", "saucer", "box", "can", "plant")
+# shape-sorter boxes, watering cans, the potted plant) and the assembly's
+# pegs and board. The reasoner is told their nouns, and the plant's look
+# (its name carries no colour); it has no box model of them, so an
+# instruction's named object is perceived whole: its colour pixels, and
+# with depth its lifted points (`perceive`'s `named`). Without the pegs and
+# the board here the assembly's critic saw the board as a red bin and the
+# pegs as blocks, and no peg under its own name: every insertion was
+# judged "not in view".
+OBJECT_NOUNS = ("mug", "rack", "cup", "saucer", "box", "can", "plant", "peg",
+                "board")
 UNCOLOURED_APPEARANCE = {"plant": ("green", "orange")}
 # The cabinet's drawer fronts (models/author_models.py DRAWER_COLOURS): seen
 # as objects only where the instruction is about a drawer itself (opening
@@ -1305,7 +1309,7 @@ def _named_object(name, colours, masks, camera, depth, use_depth,
         from_depth=from_depth), mask
 
 
-def _footprint_contains(obj, xy, margin: float = 0.0) -> bool:
+def footprint_contains(obj, xy, margin: float = 0.0) -> bool:
     x, y = _local_xy(obj, xy)
     return (abs(x) <= obj.size[0] / 2 + margin
             and abs(y) <= obj.size[1] / 2 + margin)
@@ -1330,7 +1334,7 @@ def _with_named_relations(objects: dict, config) -> dict:
                     other.position_W)) or not np.all(np.isfinite(other.size)):
                 continue
             gap = abs(bottom - other.top_z)
-            if gap <= config.support_snap and _footprint_contains(
+            if gap <= config.support_snap and footprint_contains(
                     other, obj.xy):
                 # An object on another sits on its top, not the table: the
                 # tie goes to the object.
@@ -1374,7 +1378,7 @@ def _with_container_relations(objects: dict, block_points: dict,
         xy = np.median(face[:, :2], axis=0)
         for container in containers:
             if top > container.top_z - config.container_below_top or \
-                    not _footprint_contains(container, xy):
+                    not footprint_contains(container, xy):
                 continue
             result[name] = dc.replace(
                 block, position_W=np.array([
