@@ -364,6 +364,14 @@ class FlowGroundingConfig:
     # consecutive solutions may differ by at most this much in any joint.
     ik_stride: int = 3
     max_ik_joint_step_rad: float = 1.2
+    # The first pose (the pre-grasp) is the one the motion source reaches by
+    # full IK before it moves (solve_collision_free_ik): it is checked to the
+    # motion source's tolerances and joint-limit margin (TransitConfig's
+    # defaults), not the path's 1 mm and 1 degree. A pre-grasp the arm
+    # reached only to 1.7 mm and 1.0 degree, the edge of the loose box,
+    # passed here and failed the motion before it moved (assembly seed 0,
+    # 2026-12-21: "no collision-free configuration for the first pose").
+    check_first_pose_strictly: bool = True
     # Scene points within this of the object's own cloud count as the
     # object (they move with it), m.
     object_exclusion_m: float = 0.01
@@ -1645,12 +1653,44 @@ def check_pose_sequence(poses, openings, scene_tree, scene_points_W,
             q = solve_pose_ik(arm_model, poses[k], q_previous)
             if q is None:
                 return f"pose {k}: no inverse-kinematics solution"
+            if k == 0 and config.check_first_pose_strictly:
+                why = _first_pose_unreachable(arm_model, poses[0], q,
+                                              q_previous)
+                if why:
+                    return why
             step = float(np.max(np.abs(q - q_previous)))
             if count > 0 and step > config.max_ik_joint_step_rad:
                 return (f"pose {k}: the arm would swing a joint by "
                         f"{step:.2f} rad between path samples")
             q_previous = q
     return ""
+
+
+def _first_pose_unreachable(arm_model, X_WE: RigidTransform, q_loose,
+                            q_guess) -> str:
+    """'' when the motion source's IK of the first pose (TransitConfig's
+    tolerances, inside the joint limits less its margin) converges from
+    the nominal posture or from the path check's looser solution `q_loose`;
+    else why not."""
+    from novaplan_drake.planning.transit import (
+        TransitConfig,
+        solve_pose_ik_within_limits,
+    )
+    transit = TransitConfig()
+    lower, upper = arm_model.position_limits()
+    lower = lower + transit.joint_limit_margin
+    upper = upper - transit.joint_limit_margin
+    for seed in (q_guess, q_loose):
+        if solve_pose_ik_within_limits(
+                arm_model, X_WE, seed, lower, upper,
+                transit.ik_position_tolerance,
+                transit.ik_rotation_tolerance) is not None:
+            return ""
+    return (f"pose 0: the motion source cannot reach the first pose "
+            f"(inverse kinematics to "
+            f"{1000 * transit.ik_position_tolerance:.1f} mm and "
+            f"{np.degrees(transit.ik_rotation_tolerance):.1f} deg within "
+            f"the joint limits less {transit.joint_limit_margin} rad)")
 
 
 def _approach_pose(X_WE: RigidTransform, distance: float) -> RigidTransform:

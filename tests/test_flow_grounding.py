@@ -701,6 +701,37 @@ def test_pose_checks_name_the_problem():
         [far], [0.05], None, None, 0.0, config)
 
 
+def test_a_first_pose_reached_only_loosely_is_rejected():
+    """The pre-grasp of assembly seed 0's second motion (2026-12-21): the
+    path check's IK (1 mm, 1 degree) reached it at the edge of its box,
+    the motion source's (0.2 mm, 0.2 degree) did not, and the motion failed
+    before it moved. The first pose is now checked as the source solves
+    it; a comfortable pre-grasp still passes."""
+    from novaplan_drake.station import MakeArmControlModel, MakeStation
+    from novaplan_drake.tasks import get_task
+    scenario = get_task("assembly").load_scenario()
+    arm_model = MakeArmControlModel(scenario, MakeStation(scenario))
+    edge = RigidTransform(np.array([
+        [-0.7462889560892894, 0.5073497071634898, -0.4308701296913956,
+         0.6722934204079464],
+        [0.6124254152262818, 0.7769491890475706, -0.1458940314860035,
+         0.10617881627015306],
+        [0.2607449036972265, -0.37275492254220266, -0.8905424543032636,
+         0.13124003302627046],
+        [0.0, 0.0, 0.0, 1.0]]))
+    comfortable = RigidTransform(TOP_DOWN, [0.5, 0.0, 0.15])
+    config = FlowGroundingConfig()
+    loose = dataclasses.replace(config, check_first_pose_strictly=False)
+    for first in (edge, comfortable):
+        assert check_pose_sequence([first, first], [0.05] * 2, None, None,
+                                   0.0, loose, arm_model) == ""
+    assert check_pose_sequence([comfortable, comfortable], [0.05] * 2, None,
+                               None, 0.0, config, arm_model) == ""
+    why = check_pose_sequence([edge, edge], [0.05] * 2, None, None, 0.0,
+                              config, arm_model)
+    assert "cannot reach the first pose" in why, why
+
+
 def test_carry_slows_down_to_the_speed_limit():
     """A carry faster than the limit gets a larger time scale."""
     config = FlowGroundingConfig(max_translational_speed=0.1)
