@@ -206,6 +206,9 @@ class MotionSourceState:
     # reason, failure_kind and failed_phase already the failure's, which
     # is reported when the return ends or stops).
     after_failure: bool = False
+    # The body pairs in contact at the back-off's first check (None before
+    # it): the back-off may leave them, not make new ones.
+    backoff_contacts: tuple | None = None
 
     def __deepcopy__(self, memo):
         return copy.copy(self)
@@ -643,6 +646,7 @@ class MotionSource(LeafSystem):
         """Release and back off (then return) before reporting a failure."""
         new.after_failure = True
         new.status = MotionStatus.RUNNING
+        new.backoff_contacts = None
         self._begin_tracking_phase(new, MotionPhase.BACKOFF,
                                    self._backoff_trajectory(new), now)
 
@@ -791,9 +795,29 @@ class MotionSource(LeafSystem):
     def _check_command_collision(self, new, now, elapsed, q_previous):
         collision_model = self._collision_model
         q = new.tracking.q
+        backing_off = new.phase == MotionPhase.BACKOFF
         with collision_model.padding_as(
                 -self._config.tracking_collision_tolerance):
+            if backing_off and new.backoff_contacts is None:
+                # The back-off starts where the failed motion pressed the
+                # fingers into something (a peg's fingers into the board):
+                # it goes straight back up the tool axis, out of those
+                # contacts, which must not stop it; contacts it did not
+                # start in still do. (Stopped at its first step, the arm
+                # stayed in the board and every later motion's transit
+                # started in collision: assembly_jammed seed 0,
+                # 2026-12-21.)
+                new.backoff_contacts = collision_model.colliding_pairs(
+                    q, new.gripper_opening)
+                if new.backoff_contacts:
+                    new.notes = new.notes + (
+                        "after the failure: backing off out of contact ("
+                        + ", ".join(f"{a} with {b}" for a, b in
+                                    new.backoff_contacts) + ")",)
             if collision_model.is_collision_free(q, new.gripper_opening):
+                return
+            if backing_off and set(collision_model.colliding_pairs(
+                    q, new.gripper_opening)) <= set(new.backoff_contacts):
                 return
             pairs = collision_model.describe_collisions(q,
                                                         new.gripper_opening)

@@ -399,6 +399,62 @@ class TestMotionSource(MotionSourceHarness):
         self.assertTrue(any(note.startswith("no return to the ready pose")
                             for note in report.notes), report.notes)
 
+    def test_a_back_off_leaves_the_contact_it_starts_in(self):
+        """The failed motion left the fingers pressed into something (the
+        assembly's board): the back-off must still run up out of it and
+        the arm return; a contact it did not start in still stops it."""
+        motion = straight_motion(10, [0.6, 0, 0], offset=(0, 0, 0.1))
+        for new_contact in (False, True):
+            self.collision_model.set_obstacle_boxes([])
+            self.make(MotionSourceConfig(
+                reachability_samples=0,
+                return_configuration=list(FR3_Q_READY)))
+            self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                              motion)
+            placed, backing_off = [], []
+
+            def press_in(report):
+                if report.phase != MotionPhase.BACKOFF or placed:
+                    return
+                backing_off.append(report.phase)
+                # With a new contact the slab comes only after the
+                # back-off's first check (it holds still while the gripper
+                # opens): the back-off did not start in it.
+                if new_contact and len(backing_off) < 3:
+                    return
+                # A slab around the fingertips where the back-off starts,
+                # wider than the open fingers: 6 cm up the tool axis they
+                # are clear of it.
+                p = self.tcp(self.q_desired()).translation()
+                self.collision_model.set_obstacle_boxes([ObstacleBox(
+                    "slab", (0.14, 0.14, 0.02), RigidTransform(p))])
+                placed.append(p)
+            phases = self.step(5000, on_step=press_in)
+            report = self.report()
+            self.assertTrue(placed)
+            self.assertEqual(report.status, MotionStatus.FAILED)
+            self.assertIn("track of motion 10", report.reason)
+            started_in_contact = any(
+                "backing off out of contact (" in note
+                and "an obstacle box" in note for note in report.notes)
+            self.assertEqual(started_in_contact, not new_contact,
+                             report.notes)
+            if new_contact:
+                self.assertTrue(any("the backoff stopped" in note
+                                    and "an obstacle box" in note
+                                    for note in report.notes), report.notes)
+                continue
+            self.assertEqual(phases[-4:], [MotionPhase.TRACK,
+                                           MotionPhase.BACKOFF,
+                                           MotionPhase.RETURN,
+                                           MotionPhase.FAILED])
+            self.assertTrue(any("released and backed off" in note
+                                for note in report.notes), report.notes)
+            self.assertFalse(any("the backoff stopped" in note
+                                 for note in report.notes), report.notes)
+            np.testing.assert_allclose(self.q_desired(), FR3_Q_READY,
+                                       atol=0.02)
+
     def test_a_back_off_that_cannot_move_still_returns(self):
         """A track that runs out of reach fails; a back-off that then
         stops (here the arm is knocked 0.3 rad off its command as it

@@ -274,9 +274,9 @@ class TransitCollisionModel:
             self.full_configuration(q_a, gripper_opening),
             self.full_configuration(q_b, gripper_opening)))
 
-    def describe_collisions(self, q_arm, gripper_opening=None,
-                            limit: int = 3) -> str:
-        """The colliding body pairs at a configuration, for messages."""
+    def colliding_pairs(self, q_arm, gripper_opening=None) -> tuple:
+        """The (robot body, other body) names in collision at a
+        configuration (with the current padding), in the checker's order."""
         clearance = self.checker.CalcRobotClearance(
             self.full_configuration(q_arm, gripper_opening),
             max(self._padding, 0.0) + 0.01)
@@ -289,6 +289,12 @@ class TransitCollisionModel:
             names = (self._body_label(robot), self._body_label(other))
             if names not in pairs:
                 pairs.append(names)
+        return tuple(pairs)
+
+    def describe_collisions(self, q_arm, gripper_opening=None,
+                            limit: int = 3) -> str:
+        """The colliding body pairs at a configuration, for messages."""
+        pairs = self.colliding_pairs(q_arm, gripper_opening)
         if not pairs:
             return "no colliding pair found"
         text = ", ".join(f"{a} with {b}" for a, b in pairs[:limit])
