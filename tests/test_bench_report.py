@@ -76,6 +76,18 @@ class TestWilson(unittest.TestCase):
         with self.assertRaises(ValueError):
             wilson_interval(3, 2)
 
+    def test_the_estimate_lies_inside_its_interval(self):
+        """Exactly, at 0/n and n/n too: round-off left 0/7 a lower bound of
+        3e-17 and 10/10 an upper one of 1 - 1e-16, and the figure's error
+        bars (estimate minus bound) refused the negative lengths."""
+        for trials in range(1, 31):
+            self.assertEqual(wilson_interval(0, trials)[0], 0.0)
+            self.assertEqual(wilson_interval(trials, trials)[1], 1.0)
+            for successes in range(trials + 1):
+                low, high = wilson_interval(successes, trials)
+                self.assertLessEqual(low, successes / trials)
+                self.assertGreaterEqual(high, successes / trials)
+
 
 class TestReport(unittest.TestCase):
     def test_rows_by_task_method_severity(self):

@@ -82,8 +82,13 @@ def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple:
     centre = (p + z2 / (2 * trials)) / denominator
     half_width = (z / denominator) * math.sqrt(
         p * (1 - p) / trials + z2 / (4 * trials * trials))
-    # Clamp the round-off at 0/n and n/n.
-    return (max(0.0, centre - half_width), min(1.0, centre + half_width))
+    # At 0/n the lower bound is exactly 0 and at n/n the upper exactly 1;
+    # round-off leaves 3e-17 and 1 - 1e-16 (0/7, 10/10), which put the
+    # estimate outside its own interval and made matplotlib's error bars
+    # refuse the figure.
+    low = 0.0 if successes == 0 else max(0.0, centre - half_width)
+    high = 1.0 if successes == trials else min(1.0, centre + half_width)
+    return (low, high)
 
 
 def _order(values, preferred) -> list:
@@ -379,8 +384,10 @@ def plot_success(path: Path, rows: list):
                     continue
                 xs.append(g + (m - (len(methods) - 1) / 2) * width)
                 heights.append(row["success_rate"])
-                low_errors.append(row["success_rate"] - row["wilson_low"])
-                high_errors.append(row["wilson_high"] - row["success_rate"])
+                low_errors.append(max(0.0, row["success_rate"]
+                                      - row["wilson_low"]))
+                high_errors.append(max(0.0, row["wilson_high"]
+                                       - row["success_rate"]))
                 labels.append(f"{row['successes']}/{row['trials']}")
         bars = axes.bar(xs, heights, width * 0.95, label=method,
                         yerr=[low_errors, high_errors], capsize=3)
@@ -418,9 +425,9 @@ def plot_robustness(path: Path, table: dict):
                   for i, s in enumerate(severities) if s in by_severity]
         xs = [x for x, _ in points]
         ys = [cell["success_rate"] for _, cell in points]
-        errors = [[cell["success_rate"] - cell["wilson_low"]
+        errors = [[max(0.0, cell["success_rate"] - cell["wilson_low"])
                    for _, cell in points],
-                  [cell["wilson_high"] - cell["success_rate"]
+                  [max(0.0, cell["wilson_high"] - cell["success_rate"])
                    for _, cell in points]]
         label = method if len(table) == 1 else f"{task} {method}"
         axes.errorbar(xs, ys, yerr=errors, marker="o", capsize=3,
