@@ -338,6 +338,27 @@ def test_a_drawer_is_verified_open_by_how_far_its_front_came_out():
                                            opened.rgb).success
 
 
+def test_a_drawer_opened_by_a_failed_motion_counts_on_the_retry():
+    """The first pull opened the drawer but its motion failed afterwards
+    (not verified); the retry does not move it: open, from where it was
+    before the first attempt, not "did not move"."""
+    task, closed, opened = drawer_observations(0.10)
+    vlm = EmbeddedVlm()
+    action = vlm.action_proposal(task.instruction, closed,
+                                 num_proposals=1).proposals[0]
+    # The first attempt's video started from the closed drawer.
+    vlm.video_prompt_extension(action, closed)
+    verdict = vlm.transition_verification(action, opened, opened, closed.rgb)
+    assert verdict.success, verdict.reason
+    assert "10." in verdict.reason or "9." in verdict.reason, verdict.reason
+    # With no earlier attempt seen, a drawer that stays shut is no change.
+    fresh = EmbeddedVlm()
+    fresh.action_proposal(task.instruction, closed, num_proposals=1)
+    assert fresh.transition_verification(
+        action, closed, closed, opened.rgb).failure_mode == \
+        FailureMode.NO_CHANGE
+
+
 def test_the_drawer_to_open_is_seen_and_done_once_opened():
     task = get_task("open_drawer")
     scenario = load_scenario(filename=task.scenario_file,

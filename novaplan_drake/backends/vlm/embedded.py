@@ -991,6 +991,14 @@ class EmbeddedVlm:
         if aim is None:
             return (False, FailureMode.OTHER,
                     f"the target image does not show the {name}")
+        if action.verb in ("open", "close") and before is not None and \
+                after.from_depth and before.from_depth:
+            # Before the no-change test: a drawer a failed motion already
+            # opened (the pull done, the retreat stuck) does not move in the
+            # retry and is open all the same, from where it first was
+            # (open_drawer seed 9 on 2026-12-21 read "did not move" twice
+            # with the drawer out 10.6 cm). _verify_slide has its own.
+            return self._verify_slide(action, before, after, s1.camera)
         if before is not None and after.from_depth and before.from_depth:
             moved = float(np.linalg.norm(after.position_W
                                          - before.position_W))
@@ -998,9 +1006,6 @@ class EmbeddedVlm:
                 return (False, FailureMode.NO_CHANGE,
                         f"the {name} did not move ({1000 * moved:.0f} mm "
                         f"from the start image)")
-        if action.verb in ("open", "close") and before is not None and \
-                after.from_depth and before.from_depth:
-            return self._verify_slide(action, before, after, s1.camera)
         error_m, overlap, rise_px = compare_masks(s1, s2, track)
         resting = (f"resting {after.relation} "
                    f"{display_name(after.support)}" if after.relation
