@@ -141,6 +141,10 @@ class MotionSourceConfig:
     # unseen.
     failure_backoff_distance: float = 0.06  # m
     release_time: float = 0.8  # s (the 2F-85 opens fully in ~0.6 s)
+    # A retreat that stops (out of reach, stuck, a collision ahead) ends
+    # the motion done, with the stop in its notes: the track, whose work
+    # the step is, finished. False reports it as the motion's failure.
+    retreat_failure_ends_done: bool = True
 
 
 @dc.dataclass(frozen=True)
@@ -610,6 +614,10 @@ class MotionSource(LeafSystem):
 
     def _fail(self, new: MotionSourceState, now: float, reason: str,
               hold_q=None):
+        if (new.phase == MotionPhase.RETREAT and not new.after_failure
+                and self._config.retreat_failure_ends_done):
+            self._end_retreat_early(new, now, reason)
+            return
         failed_phase = new.phase
         self._end_phase(new, now)
         new.phase = MotionPhase.FAILED
@@ -641,6 +649,24 @@ class MotionSource(LeafSystem):
                 and config.return_configuration
                 and config.failure_backoff_distance > 0):
             self._begin_backoff(new, now)
+
+    def _end_retreat_early(self, new: MotionSourceState, now: float,
+                           reason: str):
+        """The retreat stopped: the motion's work (the track, to its last
+        gripper command) is done, so the step is reported done, with the
+        stop in the notes, from where the arm is (then the return, if
+        any). Reported failed, the step was never verified: open_drawer
+        seed 9 on 2026-12-21 pulled the drawer out 10.6 cm, its retreat
+        stuck (differential IK, kStuck), and the retries were judged
+        against a drawer already open."""
+        self._end_phase(new, now)
+        new.tracking = dc.replace(new.tracking, v=np.zeros(self._num_joints),
+                                  v_previous=np.zeros(self._num_joints))
+        new.notes = new.notes + (f"the retreat stopped: {reason}",)
+        if self._config.return_configuration and self._begin_return(new,
+                                                                    now):
+            return
+        self._finish(new)
 
     def _begin_backoff(self, new: MotionSourceState, now: float):
         """Release and back off (then return) before reporting a failure."""

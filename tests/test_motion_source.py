@@ -399,6 +399,48 @@ class TestMotionSource(MotionSourceHarness):
         self.assertTrue(any(note.startswith("no return to the ready pose")
                             for note in report.notes), report.notes)
 
+    def test_a_retreat_that_stops_ends_the_motion_done(self):
+        """The track is the step's work: a retreat that stops (here the arm
+        is knocked 0.3 rad off its command as the retreat starts, as the
+        back-off is below) ends the motion done from where the arm is,
+        the stop in the notes, and the return still runs; with the option
+        off it is the motion's failure."""
+        motion = straight_motion(11, [0, 0.1, 0])
+        for ends_done, ready in ((True, []), (True, list(FR3_Q_READY)),
+                                 (False, [])):
+            self.make(MotionSourceConfig(
+                reachability_samples=0, return_configuration=ready,
+                failure_backoff_distance=0.0,
+                retreat_failure_ends_done=ends_done))
+            self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                              motion)
+            stuck = []
+
+            def follow(q):
+                if self.report().phase != MotionPhase.RETREAT:
+                    return q
+                if not stuck:
+                    stuck.append(q + np.array([0.3, 0, 0, 0, 0, 0, 0]))
+                return stuck[0]
+            phases = self.step(5000, follow=follow)
+            report = self.report()
+            self.assertTrue(stuck)
+            if not ends_done:
+                self.assertEqual(report.status, MotionStatus.FAILED)
+                self.assertEqual(report.failed_phase, MotionPhase.RETREAT)
+                continue
+            self.assertEqual(report.status, MotionStatus.DONE, report.reason)
+            self.assertTrue(any(note.startswith("the retreat stopped:")
+                                for note in report.notes), report.notes)
+            expected = ([MotionPhase.RETREAT, MotionPhase.RETURN,
+                         MotionPhase.DONE] if ready else
+                        [MotionPhase.TRACK, MotionPhase.RETREAT,
+                         MotionPhase.DONE])
+            self.assertEqual(phases[-3:], expected)
+            if ready:
+                np.testing.assert_allclose(self.q_desired(), FR3_Q_READY,
+                                           atol=0.02)
+
     def test_a_back_off_leaves_the_contact_it_starts_in(self):
         """The failed motion left the fingers pressed into something (the
         assembly's board): the back-off must still run up out of it and
