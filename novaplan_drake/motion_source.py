@@ -616,7 +616,7 @@ class MotionSource(LeafSystem):
               hold_q=None):
         if (new.phase == MotionPhase.RETREAT and not new.after_failure
                 and self._config.retreat_failure_ends_done):
-            self._end_retreat_early(new, now, reason)
+            self._end_retreat_early(new, now, reason, hold_q)
             return
         failed_phase = new.phase
         self._end_phase(new, now)
@@ -651,7 +651,7 @@ class MotionSource(LeafSystem):
             self._begin_backoff(new, now)
 
     def _end_retreat_early(self, new: MotionSourceState, now: float,
-                           reason: str):
+                           reason: str, hold_q=None):
         """The retreat stopped: the motion's work (the track, to its last
         gripper command) is done, so the step is reported done, with the
         stop in the notes, from where the arm is (then the return, if
@@ -660,8 +660,13 @@ class MotionSource(LeafSystem):
         stuck (differential IK, kStuck), and the retries were judged
         against a drawer already open."""
         self._end_phase(new, now)
-        new.tracking = dc.replace(new.tracking, v=np.zeros(self._num_joints),
-                                  v_previous=np.zeros(self._num_joints))
+        if hold_q is not None:
+            # A collision ahead: hold the last command that was free.
+            self._hold(new, hold_q, now)
+        else:
+            new.tracking = dc.replace(
+                new.tracking, v=np.zeros(self._num_joints),
+                v_previous=np.zeros(self._num_joints))
         new.notes = new.notes + (f"the retreat stopped: {reason}",)
         if self._config.return_configuration and self._begin_return(new,
                                                                     now):

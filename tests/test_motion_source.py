@@ -441,6 +441,40 @@ class TestMotionSource(MotionSourceHarness):
                 np.testing.assert_allclose(self.q_desired(), FR3_Q_READY,
                                            atol=0.02)
 
+    def test_a_retreat_stopped_by_a_collision_holds_the_free_command(self):
+        """A plate planted over the gripper once the retreat begins stops
+        it on a foreseen collision: the motion ends done, holding the last
+        command that was free, not the one that collides."""
+        motion = straight_motion(12, [0, 0.1, 0])
+        self.collision_model.set_obstacle_boxes([])
+        self.make(MotionSourceConfig(reachability_samples=0))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        planted = []
+
+        def plant_a_plate(report):
+            if report.phase != MotionPhase.RETREAT or planted:
+                return
+            # 14 cm over the TCP: clear of the gripper where the retreat
+            # starts, in its way 10 cm up.
+            p = self.tcp(self.q_desired()).translation()
+            self.collision_model.set_obstacle_boxes([ObstacleBox(
+                "plate", (0.3, 0.3, 0.01),
+                RigidTransform(p + [0.0, 0.0, 0.14]))])
+            planted.append(p)
+        self.step(5000, on_step=plant_a_plate)
+        report = self.report()
+        self.assertTrue(planted)
+        self.assertEqual(report.status, MotionStatus.DONE, report.reason)
+        self.assertTrue(any(note.startswith("the retreat stopped:")
+                            and "an obstacle box" in note
+                            for note in report.notes), report.notes)
+        with self.collision_model.padding_as(
+                -self.config.tracking_collision_tolerance):
+            self.assertTrue(self.collision_model.is_collision_free(
+                self.q_desired(), 0.085))
+        self.collision_model.set_obstacle_boxes([])
+
     def test_a_back_off_leaves_the_contact_it_starts_in(self):
         """The failed motion left the fingers pressed into something (the
         assembly's board): the back-off must still run up out of it and
