@@ -135,6 +135,20 @@ class MotionSourceHarness(unittest.TestCase):
                 break
         return phases
 
+    def knocked_in(self, phase, dq=(0.3, 0, 0, 0, 0, 0, 0)):
+        """A `follow` for step(): as `phase` starts the arm is knocked `dq`
+        off its command and stays there (a blocked or stuck arm); and the
+        list that holds where, empty until it happened."""
+        stuck = []
+
+        def follow(q):
+            if self.report().phase != phase:
+                return q
+            if not stuck:
+                stuck.append(q + np.asarray(dq, dtype=float))
+            return stuck[0]
+        return follow, stuck
+
     def tcp(self, q):
         plant = self.model.plant
         context = plant.CreateDefaultContext()
@@ -414,14 +428,7 @@ class TestMotionSource(MotionSourceHarness):
                 retreat_failure_ends_done=ends_done))
             self.dut.GetInputPort("grounded_motion").FixValue(self.context,
                                                               motion)
-            stuck = []
-
-            def follow(q):
-                if self.report().phase != MotionPhase.RETREAT:
-                    return q
-                if not stuck:
-                    stuck.append(q + np.array([0.3, 0, 0, 0, 0, 0, 0]))
-                return stuck[0]
+            follow, stuck = self.knocked_in(MotionPhase.RETREAT)
             phases = self.step(5000, follow=follow)
             report = self.report()
             self.assertTrue(stuck)
@@ -541,14 +548,7 @@ class TestMotionSource(MotionSourceHarness):
                                      return_configuration=list(FR3_Q_READY)))
         self.dut.GetInputPort("grounded_motion").FixValue(self.context,
                                                           motion)
-        stuck = []
-
-        def follow(q):
-            if self.report().phase != MotionPhase.BACKOFF:
-                return q
-            if not stuck:
-                stuck.append(q + np.array([0.3, 0, 0, 0, 0, 0, 0]))
-            return stuck[0]
+        follow, _ = self.knocked_in(MotionPhase.BACKOFF)
         phases = self.step(5000, follow=follow)
         report = self.report()
         self.assertEqual(report.status, MotionStatus.FAILED)
