@@ -45,8 +45,12 @@ def contact_sheet(videos, frames_per_row: int = 6,
     return np.vstack(rows)
 
 
-def station_observation(scenario, camera_name=None):
-    """The station at its initial state: (station, context, observation)."""
+def station_observation(scenario, camera_name=None, poses=None):
+    """The station at its initial state: (station, context, observation).
+
+    `poses` ({free body name: X_WO}) moves those bodies before the camera
+    takes its first frame (a seeded task scene, a hand-made test state).
+    """
     if not scenario.cameras:
         raise ScenarioError("the scenario has no camera to imagine from")
     camera_name = camera_name or next(iter(scenario.cameras))
@@ -62,6 +66,12 @@ def station_observation(scenario, camera_name=None):
     if station.HasInputPort("gripper.position"):
         station.GetInputPort("gripper.position").FixValue(
             context, [scenario.initial_gripper_opening])
+    if poses:
+        plant = station_plant(station)
+        plant_context = plant.GetMyMutableContextFromRoot(context)
+        for name, X_WO in poses.items():
+            plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name),
+                                  X_WO)
     # One tiny step so the camera's zero-order holds take their first frame.
     Simulator(station, context).AdvanceTo(1e-3)
     intrinsics = camera_intrinsics(scenario.cameras[camera_name].camera)

@@ -35,32 +35,6 @@ def render(objects):
 def render_task(task, poses, seed=0):
     """The task camera's Observation of `task`'s scene for `seed`, with the
     bodies in `poses` ({name: X_WO}) moved there instead."""
-    import numpy as np
-    from pydrake.systems.analysis import Simulator
-
-    from novaplan_drake.backends.embedded.twin_video import (
-        observation_from_station,
-    )
-    from novaplan_drake.sensors import camera_intrinsics
-    from novaplan_drake.station import MakeStation, station_plant
-
-    scenario = task.load_scenario()
-    station = MakeStation(scenario)
-    context = station.CreateDefaultContext()
-    actuation = f"{scenario.arm_model}.actuation"
-    if station.HasInputPort(actuation):
-        port = station.GetInputPort(actuation)
-        port.FixValue(context, np.zeros(port.size()))
-    if station.HasInputPort("gripper.position"):
-        station.GetInputPort("gripper.position").FixValue(
-            context, [scenario.initial_gripper_opening])
-    plant = station_plant(station)
-    plant_context = plant.GetMyMutableContextFromRoot(context)
-    for name, X_WO in {**task.initial_poses(seed), **poses}.items():
-        plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X_WO)
-    # One tiny step so the camera's zero-order holds take their first frame.
-    Simulator(station, context).AdvanceTo(1e-3)
-    camera = next(iter(scenario.cameras))
-    return observation_from_station(
-        station, context, camera,
-        camera_intrinsics(scenario.cameras[camera].camera))
+    return station_observation(task.load_scenario(),
+                               poses={**task.initial_poses(seed),
+                                      **poses})[2]

@@ -119,6 +119,7 @@ from novaplan_drake.backends.vlm.scene_graph import (
     CLOSED_CONTAINER_NOUNS,
     OBJECT_KIND,
     PALETTE,
+    SUPPORT_TABLE,
     TABLE_Z,
     CameraModel,
     PerceptionConfig,
@@ -193,7 +194,8 @@ def _insert_receptacle(action, scene):
 def _stands_on_table(obj) -> bool:
     """Upright on the table, measured with depth: taller than its
     footprint is long (a peg lying down is the other way round)."""
-    return (obj is not None and obj.from_depth and obj.support == "table"
+    return (obj is not None and obj.from_depth
+            and obj.support == SUPPORT_TABLE
             and np.all(np.isfinite(obj.size))
             and obj.size[2] > float(np.max(obj.size[:2])))
 
