@@ -55,7 +55,13 @@ class DifferentialIkConfig:
     # N.B. No joint acceleration limit inside the IK: with one, stopping
     # (v = 0) is no longer always feasible and the QP fails when the path
     # turns. The trajectories are smooth (minimum jerk) instead.
-    # Pull toward the nominal posture in the Jacobian's null space.
+    # Pull toward the nominal posture in the Jacobian's null space. The
+    # nominal posture is the one the trajectory started from: the FR3 has
+    # one redundant joint, and without a fixed posture to pull toward the
+    # elbow drifts along the null space while the TCP holds still (video
+    # noise). Near the shoulder singularity (joints 1 and 3 aligned, joint
+    # 2 near zero) that drift grew until the joint velocity limits
+    # capped the step and the command lagged a 0.2 m/s carry by 23 mm.
     joint_centering_gain: float = 1.0
     # Distance kept from the joint position limits, rad.
     joint_limit_margin: float = 0.02
@@ -65,6 +71,19 @@ class DifferentialIkConfig:
     max_rotation_error: float = np.deg2rad(5.0)
     # For this many consecutive IK steps.
     max_error_steps: int = 20
+    # The path's clock slows while the command lags: at `slow_down_error`
+    # of the lag limits (a fraction of max_pose_error and of
+    # max_rotation_error) it starts slowing, and at the limits it runs at
+    # `min_time_scale` of real time, so a path that needs more joint speed
+    # than the limits allow (near the shoulder singularity, joints 1 and 3
+    # aligned) is followed more slowly instead of failing. A lag that
+    # persists with the clock slowed is still unreachable.
+    slow_down_error: float = 0.3
+    min_time_scale: float = 0.05
+    # The path may fall at most this far behind real time, s, before the
+    # motion fails as unreachable (the motion source's timeout allows
+    # MotionSourceConfig.timeout_margin beyond the path's duration).
+    max_time_behind: float = 3.0
     # The measured joints may lag the commanded ones by at most this (rad):
     # more means the arm is blocked (collision) or a controller failed.
     max_joint_following_error: float = 0.25
@@ -94,6 +113,12 @@ class TrackingState:
     error_steps: int = 0
     gripper_opening: float = 0.085
     peak_pose_error: float = 0.0
+    # The commanded posture when the trajectory started: the null space
+    # pulls toward it (DifferentialIkConfig.joint_centering_gain).
+    q_nominal: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
+    # The path's own clock (seconds along the trajectory); it runs slower
+    # than real time while the command lags (DifferentialIkConfig).
+    path_time: float = 0.0
 
 
 def commanded_state(tracking: "TrackingState", time: float, period: float):
@@ -150,6 +175,23 @@ def spatial_velocity_to(X_current: RigidTransform, X_desired: RigidTransform,
     w = angle_axis.axis() * angle_axis.angle() / dt
     v = (X_desired.translation() - X_current.translation()) / dt
     return np.concatenate([w, v])
+
+
+def time_scale(translation_lag: float, rotation_lag: float,
+               config: "DifferentialIkConfig") -> float:
+    """How fast the path's clock runs (1 = real time) for a commanded pose
+    that lags the path's current pose by these amounts (m, rad).
+
+    1 up to `slow_down_error` of the lag limits, then down linearly to
+    `min_time_scale` at the limits (max_pose_error, max_rotation_error).
+    """
+    lag = max(translation_lag / config.max_pose_error,
+              rotation_lag / config.max_rotation_error)
+    start = config.slow_down_error
+    if lag <= start:
+        return 1.0
+    fraction = min((lag - start) / max(1.0 - start, 1e-9), 1.0)
+    return float(1.0 - fraction * (1.0 - config.min_time_scale))
 
 
 def check_trajectory_speeds(trajectory: PoseTrajectory,
@@ -325,6 +367,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.peak_pose_error = 0.0
         new.status = MotionStatus.RUNNING
         new.reason = ""
+        new.q_nominal = np.array(new.q)
+        new.path_time = 0.0
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -359,9 +403,6 @@ class DifferentialIkTrajectorySource(LeafSystem):
         config = self._config
         trajectory = new.trajectory
         elapsed = now - new.start_time
-        new.gripper_opening = (trajectory.gripper.opening_at(elapsed)
-                               if trajectory.gripper is not None
-                               else new.gripper_opening)
         q_measured = self._robot_state.Eval(context)[:self._num_joints]
         following = np.abs(q_measured - new.q)
         if np.max(following) > config.max_joint_following_error:
@@ -375,18 +416,32 @@ class DifferentialIkTrajectorySource(LeafSystem):
         plant.SetPositions(plant_context, new.q)
         X_WE_now = plant.CalcRelativeTransform(
             plant_context, plant.world_frame(), self._frame)
-        X_WE_next = interpolate_pose(trajectory, elapsed + config.period)
+        scale = time_scale(*pose_error(
+            X_WE_now, interpolate_pose(trajectory, new.path_time)), config)
+        new.path_time = min(new.path_time + scale * config.period,
+                            trajectory.duration + config.settle_time)
+        path_time = new.path_time
+        new.gripper_opening = (trajectory.gripper.opening_at(path_time)
+                               if trajectory.gripper is not None
+                               else new.gripper_opening)
+        if elapsed - path_time > config.max_time_behind:
+            self._fail(new, (
+                f"unreachable path at t={path_time:.3f} s of trajectory "
+                f"{trajectory.id}: slowed to follow it, the command fell "
+                f"{elapsed - path_time:.1f} s behind its schedule"))
+            return
+        X_WE_next = interpolate_pose(trajectory, path_time)
         translation_error, rotation_error = pose_error(X_WE_now, X_WE_next)
         new.peak_pose_error = max(new.peak_pose_error, translation_error)
 
-        if elapsed > trajectory.duration:
+        if path_time >= trajectory.duration:
             if (translation_error < config.settle_tolerance
                     and rotation_error < 10 * config.settle_tolerance):
                 new.status = MotionStatus.DONE
                 new.reason = (f"trajectory {trajectory.id} done in "
                               f"{elapsed:.2f} s")
                 return
-            if elapsed > trajectory.duration + config.settle_time:
+            if path_time >= trajectory.duration + config.settle_time:
                 self._fail(new, (
                     f"trajectory {trajectory.id}: the final pose was not "
                     f"reached ({translation_error * 1000:.1f} mm, "
@@ -398,12 +453,15 @@ class DifferentialIkTrajectorySource(LeafSystem):
             plant_context, JacobianWrtVariable.kV, self._frame, np.zeros(3),
             plant.world_frame(), plant.world_frame())
         V_WE_desired = spatial_velocity_to(X_WE_now, X_WE_next, config.period)
-        self._parameters.set_nominal_joint_position(new.q)
+        self._parameters.set_nominal_joint_position(
+            new.q_nominal if new.q_nominal.size else new.q)
         result = DoDifferentialInverseKinematics(
             new.q, new.v_previous, V_WE_desired, J_WE, self._parameters)
         if result.status != DifferentialInverseKinematicsStatus.kSolutionFound:
+            # kStuck: no joint velocity moves the TCP toward the path at
+            # all (the edge of the reach, a joint limit, a singularity).
             self._fail(new, (
-                f"differential IK found no solution at t={elapsed:.3f} s of "
+                f"differential IK found no solution at t={path_time:.3f} s of "
                 f"trajectory {trajectory.id} ({result.status})"))
             return
         new.v = np.array(result.joint_velocities).reshape(-1)
@@ -428,7 +486,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
                          for i in np.flatnonzero(near_limit)]
                 detail = f"; at the position limit of {', '.join(names)}"
             self._fail(new, (
-                f"unreachable pose at t={elapsed:.3f} s of trajectory "
+                f"unreachable pose at t={path_time:.3f} s of trajectory "
                 f"{trajectory.id}: the TCP lags the path by "
                 f"{translation_error * 1000:.1f} mm and "
                 f"{np.rad2deg(rotation_error):.1f} deg{detail}"))

@@ -4,6 +4,8 @@ The arm is replaced by a perfect follower: before each forced update the
 measured state is set to the commanded one, so the tests isolate the IK.
 """
 
+import dataclasses as dc
+import pathlib
 import unittest
 
 import numpy as np
@@ -17,6 +19,8 @@ from novaplan_drake.diff_ik_source import (
     check_trajectory_speeds,
     interpolate_pose,
     pose_error,
+    solve_pose_ik,
+    time_scale,
 )
 from novaplan_drake.scenario import FR3_Q_READY
 from novaplan_drake.types import GripperSchedule, MotionStatus, PoseTrajectory
@@ -54,10 +58,26 @@ class TestPureFunctions(unittest.TestCase):
         self.assertEqual(check_trajectory_speeds(slow, 3.0, 2.5), "")
 
 
+    def test_time_scale(self):
+        """The path's clock runs at real time up to the slow-down lag, then
+        slows linearly to min_time_scale at the lag limit."""
+        config = DifferentialIkConfig(max_pose_error=0.01,
+                                      max_rotation_error=0.1,
+                                      slow_down_error=0.5,
+                                      min_time_scale=0.1)
+        self.assertEqual(time_scale(0.0, 0.0, config), 1.0)
+        self.assertEqual(time_scale(0.005, 0.05, config), 1.0)
+        self.assertAlmostEqual(time_scale(0.0075, 0.0, config), 0.55)
+        # The worse of the two lags decides.
+        self.assertAlmostEqual(time_scale(0.0, 0.075, config), 0.55)
+        self.assertAlmostEqual(time_scale(0.01, 0.0, config), 0.1)
+        self.assertAlmostEqual(time_scale(0.05, 1.0, config), 0.1)
+
+
 class TestDifferentialIkTrajectorySource(unittest.TestCase):
-    def setUp(self):
+    def setUp(self, config=None):
         self.model = make_model()
-        self.config = DifferentialIkConfig()
+        self.config = config or DifferentialIkConfig()
         self.dut = DifferentialIkTrajectorySource(self.model, self.config)
         self.context = self.dut.CreateDefaultContext()
         self.q0 = np.array(FR3_Q_READY)
@@ -171,7 +191,13 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self._step(1000)
         tracking = self._tracking()
         self.assertEqual(tracking.status, MotionStatus.FAILED)
-        self.assertIn("unreachable pose", tracking.reason)
+        # The path's clock slows as the arm reaches its edge, so the IK
+        # stops (kStuck) there rather than lagging for max_error_steps.
+        self.assertRegex(tracking.reason,
+                         "unreachable|differential IK found no solution")
+        # Stopped where the reach ends, not 1.2 m out.
+        reached = self._tcp(tracking.q).translation()[0]
+        self.assertLess(reached - self.X_WE0.translation()[0], 0.9)
 
     def test_too_fast_trajectory_is_refused(self):
         """A path beyond the FR3's Cartesian speed limit is refused."""
@@ -191,6 +217,52 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self.assertEqual(tracking.status, MotionStatus.FAILED)
         self.assertIn("does not follow", tracking.reason)
 
+    def test_too_slow_joints_follow_the_path_slowly(self):
+        """A path that needs more joint speed than the IK may use is
+        followed with the path's clock slowed (to its end, the gripper on
+        the path's clock), not failed as unreachable; when it falls
+        further behind than max_time_behind, it fails and says so."""
+        slow = dc.replace(self.config, joint_velocity_fraction=0.05)
+        schedule = GripperSchedule(np.array([0.0, 0.5, 1.0]),
+                                   np.array([0.085, 0.085, 0.02]))
+        trajectory = straight_line(self.X_WE0, [0.0, 0.15, 0.0], 1.0,
+                                   gripper=schedule)
+        self.setUp(slow)
+        self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
+        self._step(100)
+        tracking = self._tracking()
+        self.assertEqual(tracking.status, MotionStatus.RUNNING)
+        # At 0.5 s of real time the path's clock is well behind it, and the
+        # gripper has not started closing (it closes after 0.5 s of path).
+        self.assertLess(tracking.path_time, 0.4)
+        self.assertAlmostEqual(tracking.gripper_opening, 0.085)
+        self._step(2000)
+        tracking = self._tracking()
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertGreater(self.context.get_time(), 1.3)
+        self.assertLess(tracking.peak_pose_error,
+                        self.config.max_pose_error)
+        translation, _ = pose_error(self._tcp(tracking.q),
+                                    trajectory.X_WE[-1])
+        self.assertLess(translation, 1e-3)
+        self.assertAlmostEqual(tracking.gripper_opening, 0.02)
+
+        # With the clock at real time, the same path lags and fails.
+        self.setUp(dc.replace(slow, min_time_scale=1.0))
+        self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
+        self._step(2000)
+        tracking = self._tracking()
+        self.assertEqual(tracking.status, MotionStatus.FAILED)
+        self.assertIn("lags the path", tracking.reason)
+
+        self.setUp(dc.replace(slow, max_time_behind=0.2))
+        self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
+        self._step(2000)
+        tracking = self._tracking()
+        self.assertEqual(tracking.status, MotionStatus.FAILED)
+        self.assertIn("behind its schedule", tracking.reason)
+        self.assertIn("unreachable", tracking.reason)
+
     def test_q_desired_interpolates_between_updates(self):
         """Between IK steps the velocity ramps and q_desired follows it."""
         trajectory = straight_line(self.X_WE0, [0.0, 0.0, -0.1], 1.0)
@@ -209,6 +281,50 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         np.testing.assert_allclose(
             q_mid, tracking.q + tracking.v_previous * 0.5 * period
             + 0.5 * a * (0.5 * period) ** 2)
+
+
+class TestRecordedCarry(unittest.TestCase):
+    """A grounded track from the benchmark (hang_mug seed 7, 2026-12-21):
+    a carry at up to 0.34 m/s that starts with joint 2 near zero, where
+    joints 1 and 3 almost align. The command once lagged it by 23 mm at
+    0.2 m/s and the motion failed: the null space pulled toward the
+    current posture (no pull at all) and the elbow drifted while the TCP
+    held still. Pulled toward the posture the track started from, it is
+    followed closely and the elbow stays put."""
+
+    def test_carry_near_the_shoulder_singularity(self):
+        from novaplan_drake.station import MakeArmControlModel, MakeStation
+        from novaplan_drake.tasks.base import get_task
+        scenario = get_task("hang_mug").load_scenario()
+        model = MakeArmControlModel(scenario, MakeStation(scenario))
+        data = np.load(pathlib.Path(__file__).parent / "data"
+                       / "hang_mug_seed7_carry.npz")
+        trajectory = PoseTrajectory(
+            id=1, times=data["times"],
+            X_WE=tuple(RigidTransform(X) for X in data["X_WE"]))
+        q_start = solve_pose_ik(model, trajectory.X_WE[0],
+                                np.array(FR3_Q_READY))
+        self.assertLess(abs(q_start[1]), 0.25)  # near the singularity
+        harness = TestDifferentialIkTrajectorySource()
+        harness.model = model
+        harness.config = DifferentialIkConfig()
+        harness.dut = DifferentialIkTrajectorySource(model, harness.config)
+        harness.context = harness.dut.CreateDefaultContext()
+        harness._set_measured(q_start)
+        harness.dut.GetInputPort("step_command").FixValue(
+            harness.context, [float(StepCommand.EXECUTE)])
+        harness.dut.GetInputPort("trajectory").FixValue(harness.context,
+                                                        trajectory)
+        harness.dut.ExecuteInitializationEvents(harness.context)
+        harness._step(4000)
+        tracking = harness._tracking()
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertLess(tracking.peak_pose_error, 5e-3)
+        # On time: no slowing was needed.
+        self.assertLess(harness.context.get_time(),
+                        trajectory.duration + 0.5)
+        # The elbow stayed on its side: joint 1 turned less than 0.5 rad.
+        self.assertLess(abs(tracking.q[0] - q_start[0]), 0.5)
 
 
 if __name__ == "__main__":
