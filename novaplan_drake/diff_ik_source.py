@@ -77,13 +77,18 @@ class DifferentialIkConfig:
     # `min_time_scale` of real time, so a path that needs more joint speed
     # than the limits allow (near the shoulder singularity, joints 1 and 3
     # aligned) is followed more slowly instead of failing. A lag that
-    # persists with the clock slowed is still unreachable.
+    # persists with the clock slowed is still unreachable. The clock slows
+    # only while full IK reaches the path's pose `slow_down_lookahead`
+    # seconds (of the path) ahead (each sample solved once): toward a pose
+    # out of reach it would only creep on until the arm stood stretched out
+    # and stuck, where even the back-off is stuck.
     slow_down_error: float = 0.3
-    min_time_scale: float = 0.05
+    min_time_scale: float = 0.25
     # The path may fall at most this far behind real time, s, before the
     # motion fails as unreachable (the motion source's timeout allows
     # MotionSourceConfig.timeout_margin beyond the path's duration).
     max_time_behind: float = 3.0
+    slow_down_lookahead: float = 0.25
     # The measured joints may lag the commanded ones by at most this (rad):
     # more means the arm is blocked (collision) or a controller failed.
     max_joint_following_error: float = 0.25
@@ -116,9 +121,16 @@ class TrackingState:
     # The commanded posture when the trajectory started: the null space
     # pulls toward it (DifferentialIkConfig.joint_centering_gain).
     q_nominal: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
-    # The path's own clock (seconds along the trajectory); it runs slower
-    # than real time while the command lags (DifferentialIkConfig).
+    # Path samples up to this index were found reachable by full IK (while
+    # slowing: DifferentialIkConfig.slow_down_error); the first sample
+    # found out of reach (-1: none yet).
+    reachable_through: int = 0
+    unreachable_index: int = -1
+    # The path's own clock (seconds along the trajectory, at the last
+    # step) and how far it has fallen behind real time: it runs slower
+    # while the command lags (DifferentialIkConfig.slow_down_error).
     path_time: float = 0.0
+    time_behind: float = 0.0
 
 
 def commanded_state(tracking: "TrackingState", time: float, period: float):
@@ -369,6 +381,9 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.reason = ""
         new.q_nominal = np.array(new.q)
         new.path_time = 0.0
+        new.time_behind = 0.0
+        new.reachable_through = 0
+        new.unreachable_index = -1
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -394,6 +409,25 @@ class DifferentialIkTrajectorySource(LeafSystem):
                     return
                 q_guess = q_solution
 
+    def _reachable_ahead(self, new: TrackingState) -> bool:
+        """Whether full IK reaches the path's first sample at least
+        `slow_down_lookahead` after `path_time` (each sample solved at most
+        once per trajectory)."""
+        times = new.trajectory.times
+        index = min(int(np.searchsorted(
+            times, new.path_time + self._config.slow_down_lookahead,
+            side="left")), times.size - 1)
+        if 0 <= new.unreachable_index <= index:
+            return False
+        if index <= new.reachable_through:
+            return True
+        if solve_pose_ik(self._model, new.trajectory.X_WE[index],
+                         new.q) is None:
+            new.unreachable_index = index
+            return False
+        new.reachable_through = index
+        return True
+
     def _fail(self, new: TrackingState, reason: str):
         new.status = MotionStatus.FAILED
         new.reason = reason
@@ -416,32 +450,39 @@ class DifferentialIkTrajectorySource(LeafSystem):
         plant.SetPositions(plant_context, new.q)
         X_WE_now = plant.CalcRelativeTransform(
             plant_context, plant.world_frame(), self._frame)
+        # The path's clock: real time less what slowing has lost (exactly
+        # real time while nothing slowed it).
+        path_time = elapsed - new.time_behind
+        new.path_time = path_time
         scale = time_scale(*pose_error(
-            X_WE_now, interpolate_pose(trajectory, new.path_time)), config)
-        new.path_time = min(new.path_time + scale * config.period,
-                            trajectory.duration + config.settle_time)
-        path_time = new.path_time
+            X_WE_now, interpolate_pose(trajectory, path_time)), config)
+        # Past the path's end the settle time is the wait, not slowing.
+        if scale < 1.0 and (path_time > trajectory.duration
+                            or not self._reachable_ahead(new)):
+            scale = 1.0
         new.gripper_opening = (trajectory.gripper.opening_at(path_time)
                                if trajectory.gripper is not None
                                else new.gripper_opening)
-        if elapsed - path_time > config.max_time_behind:
+        if new.time_behind > config.max_time_behind:
             self._fail(new, (
                 f"unreachable path at t={path_time:.3f} s of trajectory "
                 f"{trajectory.id}: slowed to follow it, the command fell "
-                f"{elapsed - path_time:.1f} s behind its schedule"))
+                f"{new.time_behind:.1f} s behind its schedule"))
             return
-        X_WE_next = interpolate_pose(trajectory, path_time)
+        X_WE_next = interpolate_pose(trajectory,
+                                     path_time + scale * config.period)
+        new.time_behind += (1.0 - scale) * config.period
         translation_error, rotation_error = pose_error(X_WE_now, X_WE_next)
         new.peak_pose_error = max(new.peak_pose_error, translation_error)
 
-        if path_time >= trajectory.duration:
+        if path_time > trajectory.duration:
             if (translation_error < config.settle_tolerance
                     and rotation_error < 10 * config.settle_tolerance):
                 new.status = MotionStatus.DONE
                 new.reason = (f"trajectory {trajectory.id} done in "
                               f"{elapsed:.2f} s")
                 return
-            if path_time >= trajectory.duration + config.settle_time:
+            if path_time > trajectory.duration + config.settle_time:
                 self._fail(new, (
                     f"trajectory {trajectory.id}: the final pose was not "
                     f"reached ({translation_error * 1000:.1f} mm, "

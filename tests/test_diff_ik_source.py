@@ -191,13 +191,14 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         self._step(1000)
         tracking = self._tracking()
         self.assertEqual(tracking.status, MotionStatus.FAILED)
-        # The path's clock slows as the arm reaches its edge, so the IK
-        # stops (kStuck) there rather than lagging for max_error_steps.
-        self.assertRegex(tracking.reason,
-                         "unreachable|differential IK found no solution")
-        # Stopped where the reach ends, not 1.2 m out.
-        reached = self._tcp(tracking.q).translation()[0]
-        self.assertLess(reached - self.X_WE0.translation()[0], 0.9)
+        self.assertIn("unreachable pose", tracking.reason)
+        self.assertIn("lags the path", tracking.reason)
+        # The path's clock did not slow toward poses out of reach (the
+        # arm would creep on until it stood stretched out and stuck).
+        self.assertLess(tracking.path_time, 3.0)
+        self.assertAlmostEqual(tracking.path_time,
+                               context.get_time() - tracking.start_time,
+                               delta=0.011)
 
     def test_too_fast_trajectory_is_refused(self):
         """A path beyond the FR3's Cartesian speed limit is refused."""

@@ -530,7 +530,8 @@ class TestMotionSource(MotionSourceHarness):
             self.assertEqual(phases[-4:], [MotionPhase.TRACK,
                                            MotionPhase.BACKOFF,
                                            MotionPhase.RETURN,
-                                           MotionPhase.FAILED])
+                                           MotionPhase.FAILED],
+                             (report.reason, report.notes))
             self.assertTrue(any("released and backed off" in note
                                 for note in report.notes), report.notes)
             self.assertFalse(any("the backoff stopped" in note
