@@ -390,6 +390,22 @@ class FlowGroundingConfig:
     carry_sweep_verbs: tuple = ("hang", "insert")
     # Scene cloud voxel size, m.
     scene_voxel_m: float = 0.005
+    # The set-down (set_down_correction): a path that ends with the
+    # object's bottom more than `set_down_tolerance_m` inside what the
+    # observation shows under it (a solid surface under at least
+    # `set_down_min_cover` of its footprint's cells, `set_down_cell_m`
+    # square) is raised to end `set_down_clearance_m` above that surface,
+    # the raise growing with the carry's progress toward its end. A hand
+    # flow whose release depth was 4 cm off put a block into the top of the
+    # cabinet it was to be set on (search seed 6, 2026-12-18 and -21: every
+    # such motion refused, the fingers in the cabinet). A negative
+    # tolerance turns the correction off.
+    set_down_tolerance_m: float = 0.006
+    set_down_clearance_m: float = 0.004
+    set_down_cell_m: float = 0.005
+    set_down_min_cover: float = 0.5
+    # Paths that turn the object more than this (a pour) are left alone.
+    set_down_max_turn_deg: float = 30.0
 
     # --- the gripper (Robotiq 2F-85, models/robotiq_2f85; as the grasp
     # proposer's AntipodalGraspConfig)
@@ -1738,6 +1754,81 @@ def check_grasp_along_path(X_OE: RigidTransform, X_WO_path, width: float,
                                support_height, config, arm_model, collide)
 
 
+def set_down_correction(object_points_W: np.ndarray,
+                        obstacles_W: np.ndarray, X_WO_path,
+                        bottom_height: float,
+                        config: FlowGroundingConfig):
+    """(X_WO_path, summary): the path raised where it would end with the
+    object inside what it is set on, else unchanged.
+
+    The object's final footprint is its observed cloud moved to the path's
+    end, binned in `set_down_cell_m` cells; a cell is covered where the
+    observation (`obstacles_W`, the scene less the object) has a point in it
+    above the object's final bottom (`bottom_height` at the start, moved
+    with the path) by more than `set_down_tolerance_m` and below its final
+    top. With at least `set_down_min_cover` of the footprint's interior
+    cells covered (those whose four neighbours are in it), the
+    surface is their points' median height, and the path is raised by how
+    far the bottom is under it plus `set_down_clearance_m`, in proportion
+    to the carry's horizontal progress (the start stays where it is). A peg
+    over its hole, a handle around a rack's arm, or an object set down
+    from above cover few cells and are left alone.
+    """
+    summary = {"raised_m": 0.0}
+    tolerance = config.set_down_tolerance_m
+    if (tolerance < 0 or len(X_WO_path) < 2 or object_points_W.shape[0] == 0
+            or obstacles_W.shape[0] == 0):
+        return X_WO_path, summary
+    X_WO0, X_WO_end = X_WO_path[0], X_WO_path[-1]
+    turn = (X_WO0.rotation().inverse() @ X_WO_end.rotation()).ToAngleAxis()
+    if math.degrees(turn.angle()) > config.set_down_max_turn_deg:
+        summary["skipped"] = "the path turns the object"
+        return X_WO_path, summary
+    X_end_start = X_WO_end.multiply(X_WO0.inverse())
+    final_W = X_end_start.multiply(object_points_W.T).T
+    rise = X_WO_end.translation()[2] - X_WO0.translation()[2]
+    bottom = bottom_height + rise
+    top = float(np.max(final_W[:, 2]))
+    cell = config.set_down_cell_m
+    cells_of_object = {tuple(c) for c in np.floor(
+        final_W[:, :2] / cell).astype(np.int64)}
+    # The footprint's interior: cells whose four neighbours are in it too.
+    # A boundary cell also holds what is just beside the object (a board's
+    # top around the hole its peg goes into).
+    footprint = {(i, j) for i, j in cells_of_object
+                 if {(i + 1, j), (i - 1, j), (i, j + 1),
+                     (i, j - 1)} <= cells_of_object}
+    between = ((obstacles_W[:, 2] > bottom + tolerance)
+               & (obstacles_W[:, 2] < top))
+    inside = obstacles_W[between]
+    summary.update(bottom_m=bottom, cells=len(footprint))
+    if inside.shape[0] == 0 or not footprint:
+        summary["covered_cells"] = 0
+        return X_WO_path, summary
+    cells = np.floor(inside[:, :2] / cell).astype(np.int64)
+    in_footprint = np.array([tuple(c) in footprint for c in cells])
+    covered = {tuple(c) for c in cells[in_footprint]}
+    summary["covered_cells"] = len(covered)
+    if len(covered) < config.set_down_min_cover * len(footprint):
+        return X_WO_path, summary
+    surface = float(np.median(inside[in_footprint, 2]))
+    raise_m = surface - bottom + config.set_down_clearance_m
+    summary.update(surface_m=surface, raised_m=raise_m)
+    start_xy = X_WO0.translation()[:2]
+    travel = float(np.linalg.norm(X_WO_end.translation()[:2] - start_xy))
+    raised = []
+    for index, X_WO in enumerate(X_WO_path):
+        if travel > 0.02:
+            progress = float(np.linalg.norm(X_WO.translation()[:2]
+                                            - start_xy)) / travel
+        else:
+            progress = index / (len(X_WO_path) - 1)
+        raised.append(RigidTransform(
+            X_WO.rotation(), X_WO.translation()
+            + [0.0, 0.0, raise_m * min(progress, 1.0)]))
+    return raised, summary
+
+
 def carry_obstacles(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                     X_WO_start: RigidTransform, X_WO_end: RigidTransform,
                     config: FlowGroundingConfig) -> np.ndarray:
@@ -2624,6 +2715,8 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         object_points_W, scene_points_W, config)
     if completed:
         quality["object_cloud_completion"] = completed
+    X_WO_path = _set_down(object_points_W, scene_points_W, X_WO_path,
+                          config, quality)
     grasp = select_grasp(
         grasp_points_W, scene_points_W, X_WO_path, proposer, config,
         arm_model, result.seconds,
@@ -2649,6 +2742,25 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
     return GroundedMotion(
         id=reference.id, source=source, valid=True, times=times, X_WE=X_WE,
         gripper=gripper, X_OE=grasp.X_OE, quality=quality)
+
+
+def _set_down(object_points_W, scene_points_W, X_WO_path, config,
+              quality):
+    """The path after set_down_correction, with its summary in quality.
+
+    The object's bottom at the start is the surface it stands on (its
+    cloud, seen from above, often stops short of its bottom)."""
+    if scene_points_W.shape[0] == 0:
+        return X_WO_path
+    distance, _ = cKDTree(object_points_W).query(scene_points_W, k=1)
+    obstacles = scene_points_W[distance > config.object_exclusion_m]
+    bottom = (config.support_height_m if config.support_height_m is not None
+              else estimate_support_height(object_points_W, scene_points_W))
+    bottom = min(bottom, float(np.percentile(object_points_W[:, 2], 1)))
+    X_WO_path, summary = set_down_correction(object_points_W, obstacles,
+                                             X_WO_path, bottom, config)
+    quality["set_down"] = json_compatible(summary)
+    return X_WO_path
 
 
 def _push_motion(reference, hand, config, arm_model, quality):

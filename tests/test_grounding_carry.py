@@ -397,3 +397,110 @@ def test_a_peg_inserted_into_a_board_is_held_near_its_top():
     plain = select_grasp(peg, scene, path, proposer, CONFIG,
                          carry_sweep=False)
     assert plain.X_OE.translation()[2] == pytest.approx(0.035)
+
+
+# ---------------------------------------------------------------------------
+# The set-down: a path that ends with the object inside what it is set on.
+
+def _cube_top(centre, half=HALF):
+    """A cube's top face as a camera above sees it."""
+    face = np.linspace(-half, half, 21)
+    return _grid(centre[0] + face, centre[1] + face, [centre[2] + half])
+
+
+def _slab(x_range, y_range, height, step=0.004):
+    """The top of a solid (a cabinet, a block below) at `height`."""
+    return _grid(np.arange(*x_range, step), np.arange(*y_range, step),
+                 [height])
+
+
+def _carry(start, goal, samples=21):
+    """A lift-carry-lower path of the object frame from start to goal."""
+    poses = []
+    for s in np.linspace(0.0, 1.0, samples):
+        p = (1 - s) * start + s * goal + [0.0, 0.0, 0.08 * np.sin(np.pi * s)]
+        poses.append(RigidTransform(p))
+    return poses
+
+
+TOP_HEIGHT = 0.10  # the cabinet's top
+
+
+def _set_down(goal_centre_z, obstacles, config=None, start=START):
+    from novaplan_drake.flow_grounding import set_down_correction
+    goal = np.array([0.4, 0.0, goal_centre_z])
+    path = _carry(start, goal)
+    return path, *set_down_correction(_cube_top(start), obstacles, path,
+                                      start[2] - HALF,
+                                      config or FlowGroundingConfig())
+
+
+def test_a_path_ending_inside_the_surface_is_raised_onto_it():
+    """The block's path ends 4 cm into the cabinet top: it is raised to end
+    with its bottom just above the top, the start left where it is."""
+    cabinet = _slab((0.29, 0.51), (-0.18, 0.18), TOP_HEIGHT)
+    path, raised, summary = _set_down(TOP_HEIGHT + HALF - 0.04, cabinet)
+    assert summary["covered_cells"] >= 0.5 * summary["cells"] > 0
+    assert summary["raised_m"] == pytest.approx(0.044, abs=1e-6)
+    bottom_end = raised[-1].translation()[2] - HALF
+    assert bottom_end == pytest.approx(TOP_HEIGHT + 0.004, abs=1e-6)
+    np.testing.assert_allclose(raised[0].translation(), path[0].translation())
+    # The raise grows along the carry: half way, about half of it.
+    middle = len(path) // 2
+    lift = raised[middle].translation()[2] - path[middle].translation()[2]
+    assert 0.3 * 0.044 < lift < 0.7 * 0.044
+
+
+@pytest.mark.parametrize("into", [0.0, 0.004])
+def test_a_path_ending_on_the_surface_or_within_tolerance_is_kept(into):
+    cabinet = _slab((0.29, 0.51), (-0.18, 0.18), TOP_HEIGHT)
+    path, raised, summary = _set_down(TOP_HEIGHT + HALF - into, cabinet)
+    assert summary["raised_m"] == 0.0
+    assert raised is path
+
+
+def test_a_peg_over_its_hole_is_not_raised():
+    """The board's top around the hole lies in the footprint's boundary
+    cells only; the interior is the hole (nothing seen above the peg's
+    bottom): the insertion is kept."""
+    board_top = 0.03
+    x, y = np.meshgrid(np.arange(0.30, 0.50, 0.002),
+                       np.arange(-0.10, 0.10, 0.002), indexing="ij")
+    x, y = x.ravel(), y.ravel()
+    outside_hole = np.hypot(x - 0.4, y) > HALF + 0.001
+    board = np.column_stack([x[outside_hole], y[outside_hole],
+                             np.full(np.count_nonzero(outside_hole),
+                                     board_top)])
+    # The peg's final bottom 2 cm under the board's top: in its hole.
+    path, raised, summary = _set_down(board_top - 0.02 + HALF, board)
+    assert summary["raised_m"] == 0.0
+    assert raised is path
+
+
+def test_a_bar_through_the_footprint_is_not_a_surface():
+    """A rack's arm through the handle crosses a few cells: kept."""
+    bar = _grid(np.arange(0.3, 0.5, 0.002), np.arange(-0.004, 0.005, 0.002),
+                [0.11])
+    path, raised, summary = _set_down(0.10, bar)
+    assert 0 < summary["covered_cells"] < 0.5 * summary["cells"]
+    assert raised is path
+
+
+def test_the_set_down_correction_can_be_turned_off():
+    cabinet = _slab((0.29, 0.51), (-0.18, 0.18), TOP_HEIGHT)
+    config = FlowGroundingConfig(set_down_tolerance_m=-1.0)
+    path, raised, summary = _set_down(TOP_HEIGHT + HALF - 0.04, cabinet,
+                                      config)
+    assert raised is path and summary["raised_m"] == 0.0
+
+
+def test_a_turning_path_is_left_alone():
+    """A pour turns the object: its bottom is no longer where it was."""
+    from novaplan_drake.flow_grounding import set_down_correction
+    cabinet = _slab((0.29, 0.51), (-0.18, 0.18), TOP_HEIGHT)
+    path = _carry(START, np.array([0.4, 0.0, TOP_HEIGHT]))
+    path[-1] = RigidTransform(RotationMatrix.MakeXRotation(0.8),
+                              path[-1].translation())
+    raised, summary = set_down_correction(
+        _cube_top(START), cabinet, path, 0.0, FlowGroundingConfig())
+    assert raised is path and "turns" in summary["skipped"]
