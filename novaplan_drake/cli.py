@@ -85,6 +85,16 @@ def _bench_grounding(args) -> int:
     return 0
 
 
+def _bench_tracks(args) -> int:
+    from novaplan_drake.bench.tracks import run_tracks_benchmark
+    result = run_tracks_benchmark(args.folders)
+    if not args.rows:
+        result = {key: value for key, value in result.items()
+                  if key != "rows"}
+    _print_result(result, args.json)
+    return 0
+
+
 def _bench_tasks(args) -> int:
     from novaplan_drake.bench.tasks import run_bench_tasks_command
     return run_bench_tasks_command(args)
@@ -270,6 +280,16 @@ def make_parser() -> argparse.ArgumentParser:
                            help="a line per video while it runs")
     grounding.add_argument("--json", action="store_true")
     grounding.set_defaults(handler=_bench_grounding)
+
+    tracks = benches.add_parser(
+        "tracks", help="replay recorded grounded motions (bench tasks "
+                       "--record folders) through the differential IK, the "
+                       "arm a perfect follower: which are followed")
+    tracks.add_argument("folders", nargs="+")
+    tracks.add_argument("--rows", action="store_true",
+                        help="every track's row, not just the failures")
+    tracks.add_argument("--json", action="store_true")
+    tracks.set_defaults(handler=_bench_tracks)
 
     # The task benchmark (docs in novaplan_drake/bench/tasks.py, report.py).
     from novaplan_drake.bench.report import add_bench_report_arguments

@@ -74,24 +74,8 @@ class TestPureFunctions(unittest.TestCase):
         self.assertAlmostEqual(time_scale(0.05, 1.0, config), 0.1)
 
 
-class TestDifferentialIkTrajectorySource(unittest.TestCase):
-    def setUp(self, config=None):
-        self.model = make_model()
-        self.config = config or DifferentialIkConfig()
-        self.dut = DifferentialIkTrajectorySource(self.model, self.config)
-        self.context = self.dut.CreateDefaultContext()
-        self.q0 = np.array(FR3_Q_READY)
-        self._set_measured(self.q0)
-        self.dut.GetInputPort("step_command").FixValue(
-            self.context, [float(StepCommand.EXECUTE)])
-        self.dut.GetInputPort("trajectory").FixValue(self.context,
-                                                     PoseTrajectory.empty())
-        self.dut.ExecuteInitializationEvents(self.context)
-        plant = self.model.plant
-        plant_context = plant.CreateDefaultContext()
-        plant.SetPositions(plant_context, self.q0)
-        self.X_WE0 = plant.CalcRelativeTransform(
-            plant_context, plant.world_frame(), self.model.tcp_frame())
+class _SourceHarness:
+    """Forced updates of `self.dut` on `self.context` (see the module)."""
 
     def _set_measured(self, q):
         self.dut.GetInputPort("robot_state").FixValue(
@@ -122,6 +106,26 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
         plant.SetPositions(plant_context, q)
         return plant.CalcRelativeTransform(plant_context, plant.world_frame(),
                                            self.model.tcp_frame())
+
+
+class TestDifferentialIkTrajectorySource(_SourceHarness, unittest.TestCase):
+    def setUp(self, config=None):
+        self.model = make_model()
+        self.config = config or DifferentialIkConfig()
+        self.dut = DifferentialIkTrajectorySource(self.model, self.config)
+        self.context = self.dut.CreateDefaultContext()
+        self.q0 = np.array(FR3_Q_READY)
+        self._set_measured(self.q0)
+        self.dut.GetInputPort("step_command").FixValue(
+            self.context, [float(StepCommand.EXECUTE)])
+        self.dut.GetInputPort("trajectory").FixValue(self.context,
+                                                     PoseTrajectory.empty())
+        self.dut.ExecuteInitializationEvents(self.context)
+        plant = self.model.plant
+        plant_context = plant.CreateDefaultContext()
+        plant.SetPositions(plant_context, self.q0)
+        self.X_WE0 = plant.CalcRelativeTransform(
+            plant_context, plant.world_frame(), self.model.tcp_frame())
 
     def test_initialization_holds_the_measured_posture(self):
         """After initialization the command is the measured q, status idle."""
@@ -284,7 +288,7 @@ class TestDifferentialIkTrajectorySource(unittest.TestCase):
             + 0.5 * a * (0.5 * period) ** 2)
 
 
-class TestRecordedCarry(unittest.TestCase):
+class TestRecordedCarry(_SourceHarness, unittest.TestCase):
     """A grounded track from the benchmark (hang_mug seed 7, 2026-12-21):
     a carry at up to 0.34 m/s that starts with joint 2 near zero, where
     joints 1 and 3 almost align. The command once lagged it by 23 mm at
@@ -306,23 +310,22 @@ class TestRecordedCarry(unittest.TestCase):
         q_start = solve_pose_ik(model, trajectory.X_WE[0],
                                 np.array(FR3_Q_READY))
         self.assertLess(abs(q_start[1]), 0.25)  # near the singularity
-        harness = TestDifferentialIkTrajectorySource()
-        harness.model = model
-        harness.config = DifferentialIkConfig()
-        harness.dut = DifferentialIkTrajectorySource(model, harness.config)
-        harness.context = harness.dut.CreateDefaultContext()
-        harness._set_measured(q_start)
-        harness.dut.GetInputPort("step_command").FixValue(
-            harness.context, [float(StepCommand.EXECUTE)])
-        harness.dut.GetInputPort("trajectory").FixValue(harness.context,
-                                                        trajectory)
-        harness.dut.ExecuteInitializationEvents(harness.context)
-        harness._step(4000)
-        tracking = harness._tracking()
+        self.model = model
+        self.config = DifferentialIkConfig()
+        self.dut = DifferentialIkTrajectorySource(model, self.config)
+        self.context = self.dut.CreateDefaultContext()
+        self._set_measured(q_start)
+        self.dut.GetInputPort("step_command").FixValue(
+            self.context, [float(StepCommand.EXECUTE)])
+        self.dut.GetInputPort("trajectory").FixValue(self.context,
+                                                     trajectory)
+        self.dut.ExecuteInitializationEvents(self.context)
+        self._step(4000)
+        tracking = self._tracking()
         self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
         self.assertLess(tracking.peak_pose_error, 5e-3)
         # On time: no slowing was needed.
-        self.assertLess(harness.context.get_time(),
+        self.assertLess(self.context.get_time(),
                         trajectory.duration + 0.5)
         # The elbow stayed on its side: joint 1 turned less than 0.5 rad.
         self.assertLess(abs(tracking.q[0] - q_start[0]), 0.5)
