@@ -99,6 +99,18 @@ class DifferentialIkConfig:
     # evenly spaced samples, 0 to skip).
     reachability_samples: int = 5
 
+    def __post_init__(self):
+        if not 0.0 < self.min_time_scale <= 1.0:
+            raise ValueError(f"DifferentialIkConfig.min_time_scale must be "
+                             f"in (0, 1], got {self.min_time_scale}")
+        if not 0.0 <= self.slow_down_error < 1.0:
+            raise ValueError(f"DifferentialIkConfig.slow_down_error must be "
+                             f"in [0, 1), got {self.slow_down_error}")
+        for name in ("max_time_behind", "slow_down_lookahead"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DifferentialIkConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
+
 
 @dc.dataclass
 class TrackingState:

@@ -393,8 +393,8 @@ class FlowGroundingConfig:
     # The set-down (set_down_correction): a path that ends with the
     # object's bottom more than `set_down_tolerance_m` inside what the
     # observation shows under it (a solid surface under at least
-    # `set_down_min_cover` of its footprint's cells, `set_down_cell_m`
-    # square) is raised to end `set_down_clearance_m` above that surface,
+    # `set_down_min_cover` of its footprint's interior cells,
+    # `set_down_cell_m` square) is raised to end `set_down_clearance_m` above that surface,
     # the raise growing with the carry's progress toward its end. A hand
     # flow whose release depth was 4 cm off put a block into the top of the
     # cabinet it was to be set on (search seed 6, 2026-12-18 and -21: every
@@ -488,7 +488,7 @@ class FlowGroundingConfig:
                      "reanchor_gap_min_area_fraction",
                      "reanchor_tail_min_valid_fraction",
                      "reanchor_tail_max_area_fraction",
-                     "reanchor_static_min_iou"):
+                     "reanchor_static_min_iou", "set_down_min_cover"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be in "
                                  f"[0, 1], got {getattr(self, name)}")
@@ -498,11 +498,15 @@ class FlowGroundingConfig:
                      "reanchor_static_max_depth_change_m",
                      "hand_contact_search_frames",
                      "top_only_extrusion_m", "top_only_max_height_m",
-                     "top_only_step_m",
+                     "top_only_step_m", "set_down_clearance_m",
+                     "set_down_max_turn_deg",
                      "reanchor_first_pass_forward_backward_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
+        if not self.set_down_cell_m > 0:
+            raise ValueError(f"FlowGroundingConfig.set_down_cell_m must be "
+                             f"> 0, got {self.set_down_cell_m}")
         verbs = self.carry_sweep_verbs
         if isinstance(verbs, str) or not all(
                 isinstance(verb, str) and verb.strip() for verb in verbs):

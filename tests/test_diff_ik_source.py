@@ -58,6 +58,14 @@ class TestPureFunctions(unittest.TestCase):
         self.assertEqual(check_trajectory_speeds(slow, 3.0, 2.5), "")
 
 
+    def test_bad_slowing_settings_name_the_field(self):
+        for name, value in (("min_time_scale", 0.0), ("min_time_scale", 1.5),
+                            ("slow_down_error", 1.0),
+                            ("max_time_behind", -1.0),
+                            ("slow_down_lookahead", -0.1)):
+            with self.assertRaisesRegex(ValueError, name):
+                DifferentialIkConfig(**{name: value})
+
     def test_time_scale(self):
         """The path's clock runs at real time up to the slow-down lag, then
         slows linearly to min_time_scale at the lag limit."""

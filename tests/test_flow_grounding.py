@@ -465,6 +465,12 @@ def test_bad_config_names_the_field():
         FlowGroundingConfig(carry_sweep_verbs="hang")
     with pytest.raises(ValueError, match="carry_sweep_verbs"):
         FlowGroundingConfig(carry_sweep_verbs=("hang", ""))
+    with pytest.raises(ValueError, match="set_down_cell_m"):
+        FlowGroundingConfig(set_down_cell_m=0.0)
+    with pytest.raises(ValueError, match="set_down_min_cover"):
+        FlowGroundingConfig(set_down_min_cover=1.5)
+    with pytest.raises(ValueError, match="set_down_clearance_m"):
+        FlowGroundingConfig(set_down_clearance_m=-0.001)
     for name in ("reanchor_static_min_iou", "hand_contact_search_frames",
                  "top_only_extrusion_m",
                  "reanchor_first_pass_forward_backward_px"):
