@@ -394,8 +394,9 @@ class FlowGroundingConfig:
     # object's bottom more than `set_down_tolerance_m` inside what the
     # observation shows under it (a solid surface under at least
     # `set_down_min_cover` of its footprint's interior cells,
-    # `set_down_cell_m` square) is raised to end `set_down_clearance_m` above that surface,
-    # the raise growing with the carry's progress toward its end. A hand
+    # `set_down_cell_m` square) is raised to end `set_down_clearance_m`
+    # above that surface, the raise growing with the carry's progress
+    # toward its end. A hand
     # flow whose release depth was 4 cm off put a block into the top of the
     # cabinet it was to be set on (search seed 6, 2026-12-18 and -21: every
     # such motion refused, the fingers in the cabinet). A negative
@@ -1914,6 +1915,25 @@ def observation_scene_cloud(observation: Observation, centre_W: np.ndarray,
     return _voxel_downsample(p_W, voxel)
 
 
+def support_height(object_points_W: np.ndarray, scene_points_W: np.ndarray,
+                   config: FlowGroundingConfig) -> float:
+    """config.support_height_m, or estimate_support_height's."""
+    if config.support_height_m is not None:
+        return config.support_height_m
+    return estimate_support_height(object_points_W, scene_points_W)
+
+
+def scene_less_object(object_points_W: np.ndarray,
+                      scene_points_W: np.ndarray,
+                      config: FlowGroundingConfig) -> np.ndarray:
+    """The scene points farther than object_exclusion_m from the object's
+    cloud: those on the object move with it, they are not obstacles."""
+    if scene_points_W.shape[0] == 0 or object_points_W.shape[0] == 0:
+        return scene_points_W
+    distance, _ = cKDTree(object_points_W).query(scene_points_W, k=1)
+    return scene_points_W[distance > config.object_exclusion_m]
+
+
 def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                  X_WO_path, proposer, config: FlowGroundingConfig,
                  arm_model=None, seconds: dict | None = None,
@@ -1933,16 +1953,8 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     if not candidates:
         return GraspChoice(False, "the grasp proposer found no grasp on the "
                                   "object's points")
-    support = (config.support_height_m if config.support_height_m
-               is not None else estimate_support_height(object_points_W,
-                                                        scene_points_W))
-    # Scene points on the object move with it: not obstacles.
-    object_tree = cKDTree(object_points_W)
-    if scene_points_W.shape[0]:
-        distance, _ = object_tree.query(scene_points_W, k=1)
-        obstacles = scene_points_W[distance > config.object_exclusion_m]
-    else:
-        obstacles = scene_points_W
+    support = support_height(object_points_W, scene_points_W, config)
+    obstacles = scene_less_object(object_points_W, scene_points_W, config)
     obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
     carry_points = (carry_obstacles(object_points_W, obstacles, X_WO0,
                                     X_WO_path[-1], config) if carry_sweep
@@ -2756,13 +2768,12 @@ def _set_down(object_points_W, scene_points_W, X_WO_path, config,
     cloud, seen from above, often stops short of its bottom)."""
     if scene_points_W.shape[0] == 0:
         return X_WO_path
-    distance, _ = cKDTree(object_points_W).query(scene_points_W, k=1)
-    obstacles = scene_points_W[distance > config.object_exclusion_m]
-    bottom = (config.support_height_m if config.support_height_m is not None
-              else estimate_support_height(object_points_W, scene_points_W))
-    bottom = min(bottom, float(np.percentile(object_points_W[:, 2], 1)))
-    X_WO_path, summary = set_down_correction(object_points_W, obstacles,
-                                             X_WO_path, bottom, config)
+    bottom = min(support_height(object_points_W, scene_points_W, config),
+                 float(np.percentile(object_points_W[:, 2], 1)))
+    X_WO_path, summary = set_down_correction(
+        object_points_W,
+        scene_less_object(object_points_W, scene_points_W, config),
+        X_WO_path, bottom, config)
     quality["set_down"] = json_compatible(summary)
     return X_WO_path
 
