@@ -16,6 +16,7 @@ DATA = pathlib.Path(__file__).parent / "data"
 def _record(folder, run, motion_id, times, X_WE, valid=True):
     step = folder / "runs" / run / "step_000"
     step.mkdir(parents=True, exist_ok=True)
+    (step.parent / "run.json").write_text(json.dumps({"task": "hang_mug"}))
     np.savez(step / f"grounded_motion_{motion_id}.npz", times=times,
              X_WE=X_WE, valid=np.array(valid), source=np.array("object"),
              gripper_times=np.zeros(0), gripper_openings=np.zeros(0))

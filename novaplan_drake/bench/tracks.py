@@ -7,32 +7,33 @@ folder), starts the arm at the full-IK solution of the track's first pose
 it with the arm a perfect follower (the measured state is the command):
 which tracks the IK follows to their end, the peak lag, the peak joint
 speed and the command's peak joint acceleration. The task is read from
-the run folder's name (<task>_<method>_<severity>_<seed>), its scenario
-gives the arm's model. No contact, no controller: this isolates the IK
+the run folder's run.json; its scenario gives the arm's model. No contact, no controller: this isolates the IK
 from the arm's dynamics, so a change to the IK can be checked on the
 benchmark's own paths in minutes instead of hours of episodes.
 """
 
-import re
+import json
 from pathlib import Path
 
 import numpy as np
 from pydrake.math import RigidTransform
 
-_RUN = re.compile(r"^(?P<task>.+)_(?P<method>novaplan\S*|novaflow)_"
-                  r"(?P<severity>clean|default|hard|custom)_(?P<seed>\d+)$")
-
 
 def find_tracks(folders) -> list:
-    """(task, path) of every valid recorded track under `folders`, sorted."""
-    found = []
+    """(task, path) of every recorded track under `folders`, sorted; the
+    task from the run.json of the episode's run folder (tracks outside one
+    are skipped)."""
+    found, tasks = [], {}
     for folder in folders:
         for path in sorted(Path(folder).rglob("grounded_motion_*.npz")):
-            run = next((p.name for p in path.parents
-                        if _RUN.match(p.name)), None)
+            run = next((p for p in path.parents
+                        if (p / "run.json").is_file()), None)
             if run is None:
                 continue
-            found.append((_RUN.match(run)["task"], path))
+            if run not in tasks:
+                tasks[run] = json.loads((run / "run.json").read_text())[
+                    "task"]
+            found.append((tasks[run], path))
     return found
 
 
