@@ -97,6 +97,7 @@ import collections
 import dataclasses as dc
 import math
 import time
+import warnings
 
 import cv2
 import numpy as np
@@ -137,6 +138,7 @@ from novaplan_drake.grounding.hand import (
     hand_pixel_speeds,
     hand_rest_after,
 )
+from novaplan_drake.grounding.insertion import insertion_fit, top_band
 from novaplan_drake.grounding.rigid import (
     ObjectMotionEstimate,
     homogeneous,
@@ -407,6 +409,37 @@ class FlowGroundingConfig:
     set_down_min_cover: float = 0.5
     # Paths that turn the object more than this (a pour) are left alone.
     set_down_max_turn_deg: float = 30.0
+    # The insertion fit (grounding/insertion.py): a carry that ends with
+    # the object's bottom below a rim around its footprint (points higher
+    # than the bottom by `insert_rim_tolerance_m`, lower than its top
+    # plus `insert_rim_above_m`, in `insert_min_sectors` of eight sectors)
+    # is refitted to end upright in the opening: moved up to
+    # `insert_max_shift_m` and turned up to 45 degrees where the rim keeps
+    # `insert_margin_m` clear (rim points binned in `insert_cell_m`
+    # cells), carried `insert_entry_clearance_m` over the rim and released
+    # `insert_depth_m` into the opening. A hand flow ended 31 mm off a
+    # 1.6 mm-a-side hole, tilted 13 degrees (insertion seed 0,
+    # 2026-12-24). Paths that tilt the object more than
+    # `insert_max_tilt_deg` (a pour) are left alone, as are fits that
+    # leave more than `insert_max_intrusion` rim points deeper than
+    # `insert_intrusion_depth_m` in the footprint.
+    insert_fit: bool = True
+    insert_rim_tolerance_m: float = 0.006
+    insert_rim_above_m: float = 0.03
+    insert_min_sectors: int = 7
+    insert_max_shift_m: float = 0.045
+    insert_margin_m: float = 0.005
+    insert_cell_m: float = 0.0015
+    insert_entry_clearance_m: float = 0.015
+    insert_depth_m: float = 0.01
+    insert_max_tilt_deg: float = 25.0
+    insert_max_intrusion: int = 5
+    insert_intrusion_depth_m: float = 0.003
+    # A tight opening: the rim within this of the fitted footprint on
+    # `insert_min_sectors` sides (the sorting's bins leave 50 mm).
+    insert_max_gap_m: float = 0.006
+    # The footprint's outline: the object's points within this of its top.
+    insert_top_band_m: float = 0.003
 
     # --- the gripper (Robotiq 2F-85, models/robotiq_2f85; as the grasp
     # proposer's AntipodalGraspConfig)
@@ -500,11 +533,22 @@ class FlowGroundingConfig:
                      "hand_contact_search_frames",
                      "top_only_extrusion_m", "top_only_max_height_m",
                      "top_only_step_m", "set_down_clearance_m",
-                     "set_down_max_turn_deg",
+                     "set_down_max_turn_deg", "insert_rim_tolerance_m",
+                     "insert_rim_above_m", "insert_max_shift_m",
+                     "insert_margin_m", "insert_entry_clearance_m",
+                     "insert_depth_m", "insert_max_tilt_deg",
+                     "insert_max_intrusion", "insert_intrusion_depth_m",
+                     "insert_top_band_m", "insert_max_gap_m",
                      "reanchor_first_pass_forward_backward_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
                                  f"got {getattr(self, name)}")
+        if not self.insert_cell_m > 0:
+            raise ValueError(f"FlowGroundingConfig.insert_cell_m must be "
+                             f"> 0, got {self.insert_cell_m}")
+        if not 1 <= self.insert_min_sectors <= 8:
+            raise ValueError(f"FlowGroundingConfig.insert_min_sectors must "
+                             f"be in [1, 8], got {self.insert_min_sectors}")
         if not self.set_down_cell_m > 0:
             raise ValueError(f"FlowGroundingConfig.set_down_cell_m must be "
                              f"> 0, got {self.set_down_cell_m}")
@@ -2731,8 +2775,12 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         object_points_W, scene_points_W, config)
     if completed:
         quality["object_cloud_completion"] = completed
-    X_WO_path = _set_down(object_points_W, scene_points_W, X_WO_path,
-                          config, quality)
+    X_WO_path, inserted = _insertion_fit(
+        observation, masks[0], object_points_W, scene_points_W, X_WO_path,
+        config, quality)
+    if not inserted:
+        X_WO_path = _set_down(object_points_W, scene_points_W, X_WO_path,
+                              config, quality)
     grasp = select_grasp(
         grasp_points_W, scene_points_W, X_WO_path, proposer, config,
         arm_model, result.seconds,
@@ -2760,16 +2808,67 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         gripper=gripper, X_OE=grasp.X_OE, quality=quality)
 
 
+def _start_bottom(object_points_W, scene_points_W, config) -> float:
+    """The object's bottom at the start: the surface it stands on (its
+    cloud, seen from above, often stops short of its bottom)."""
+    return min(support_height(object_points_W, scene_points_W, config),
+               float(np.percentile(object_points_W[:, 2], 1)))
+
+
+def smoothed_object_cloud(observation: Observation,
+                          object_mask_video: np.ndarray) -> np.ndarray:
+    """The track object's points in the world from the REAL depth, each
+    pixel's depth the median of its 3 x 3 neighbours on the object (a
+    third of the noise, for outlining its top; the mask is not eroded,
+    and what it holds of the table beside lies far below the top)."""
+    intrinsics = observation.intrinsics
+    mask = _resize_nearest(object_mask_video.astype(np.uint8),
+                           intrinsics.width, intrinsics.height).astype(bool)
+    rows, columns = np.nonzero(mask)
+    if rows.size == 0:
+        return np.zeros((0, 3))
+    depth = np.where(mask, observation.depth, np.nan).astype(np.float64)
+    padded = np.pad(depth, 1, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (3, 3))
+    smoothed = np.full_like(depth, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
+        smoothed[rows, columns] = np.nanmedian(
+            windows[rows, columns].reshape(rows.size, 9), axis=1)
+    p_C = depth_image_to_point_cloud(smoothed.astype(np.float32),
+                                     intrinsics)
+    if p_C.shape[0] == 0:
+        return p_C
+    return observation.X_WC.multiply(p_C.T).T
+
+
+def _insertion_fit(observation, object_mask_video, object_points_W,
+                   scene_points_W, X_WO_path, config, quality):
+    """(path, whether refitted) after insertion_fit, with its summary in
+    quality. The rim is the observation at full resolution near the
+    path's end (the scene cloud's 5 mm voxels are coarser than the
+    opening's clearance)."""
+    if not config.insert_fit or scene_points_W.shape[0] == 0:
+        return X_WO_path, False
+    bottom = _start_bottom(object_points_W, scene_points_W, config)
+    end = X_WO_path[-1].translation()
+    rim_W = observation_scene_cloud(observation, end, 0.15, 0.0, stride=1)
+    rim_W = scene_less_object(object_points_W, rim_W, config)
+    top_W = top_band(smoothed_object_cloud(observation, object_mask_video),
+                     config.insert_top_band_m)
+    X_WO_path, summary = insertion_fit(
+        object_points_W, rim_W, X_WO_path, bottom, config,
+        top_points_W=top_W)
+    quality["insertion_fit"] = json_compatible(summary)
+    return X_WO_path, bool(summary["applied"])
+
+
 def _set_down(object_points_W, scene_points_W, X_WO_path, config,
               quality):
-    """The path after set_down_correction, with its summary in quality.
-
-    The object's bottom at the start is the surface it stands on (its
-    cloud, seen from above, often stops short of its bottom)."""
+    """The path after set_down_correction, with its summary in quality."""
     if scene_points_W.shape[0] == 0:
         return X_WO_path
-    bottom = min(support_height(object_points_W, scene_points_W, config),
-                 float(np.percentile(object_points_W[:, 2], 1)))
+    bottom = _start_bottom(object_points_W, scene_points_W, config)
     X_WO_path, summary = set_down_correction(
         object_points_W,
         scene_less_object(object_points_W, scene_points_W, config),

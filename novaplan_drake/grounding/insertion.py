@@ -1,0 +1,368 @@
+"""The insertion fit: a carry that ends in a tight opening, fitted to the
+opening the observation shows.
+
+A video shows where an object goes, never to the millimetre: a hand flow
+put the yellow block 31 mm off the purple box's hole, tilted 13 degrees
+and turned 26 degrees from the hole's sides (insertion seed 0,
+2026-12-24), and the hole leaves 1.6 mm a side. Where the carry ends with
+the object's bottom below a rim that surrounds its footprint (a hole in a
+lid, a pocket, a board's hole), the opening is in the observation, seen
+before the motion: the rim's cells. The fit moves and turns the object's
+upright footprint (its observed cloud at the start, seen from above) to
+where it keeps clear of the rim (`fit_footprint`), and the path becomes a
+lift to above the rim, a transfer there, and a straight descent into the
+opening (`insertion_path`); the object is released a little way in, where
+the opening's walls guide it.
+
+Pure functions of the observation's points and the path; the grounding
+calls `insertion_fit` before its set-down check.
+"""
+
+import dataclasses as dc
+import math
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+# The footprint's turns tried in the coarse search, radians either way:
+# a square's sides repeat every 90 degrees.
+_MAX_TURN = math.radians(45.0)
+
+
+def _yaw_of(R: np.ndarray) -> float:
+    """The turn about the vertical closest to rotation matrix R."""
+    return math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+
+
+def _tilt_of(R: np.ndarray) -> float:
+    """The angle R turns the vertical by, radians."""
+    return math.acos(float(np.clip(R[2, 2], -1.0, 1.0)))
+
+
+@dc.dataclass
+class Footprint:
+    """A convex footprint seen from above: the points p with
+    normals[k] . p <= reach[k] for every k (unit normals, metres)."""
+
+    normals: np.ndarray   # (K, 2)
+    reach: np.ndarray     # (K,)
+
+    def vertices(self) -> np.ndarray:
+        """Where adjacent edges' lines cross, counter-clockwise (some may
+        coincide)."""
+        n1, n2 = self.normals, np.roll(self.normals, -1, axis=0)
+        r1, r2 = self.reach, np.roll(self.reach, -1)
+        determinant = n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0]
+        return np.stack([(r1 * n2[:, 1] - r2 * n1[:, 1]) / determinant,
+                         (n1[:, 0] * r2 - n2[:, 0] * r1) / determinant],
+                        axis=1)
+
+    def centroid(self) -> np.ndarray:
+        return _polygon_centroid(self.vertices())
+
+    def moved(self, turn: float, shift) -> "Footprint":
+        """Turned by `turn` about the origin, then moved by `shift`."""
+        c, s = math.cos(turn), math.sin(turn)
+        normals = self.normals @ np.array([[c, s], [-s, c]])
+        return Footprint(normals, self.reach + normals @ np.asarray(shift))
+
+    def outside(self, points_xy: np.ndarray) -> np.ndarray:
+        """Each point's distance outside the footprint (negative inside;
+        outside a corner, the larger edge distance)."""
+        return np.max(points_xy @ self.normals.T - self.reach, axis=1)
+
+
+def footprint_of(top_points_W: np.ndarray, quantile: float = 99.5,
+                 directions: int = 36) -> Footprint:
+    """The object's footprint seen from above: its edge in each of
+    `directions` at the `quantile` percentile of the points' reach that
+    way (the noisy cloud's own hull overreaches by its outliers: 7 mm on
+    the yellow block's side toward the camera)."""
+    angles = np.arange(directions) * (2 * math.pi / directions)
+    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    reach = np.percentile(top_points_W[:, :2] @ normals.T, quantile, axis=0)
+    return Footprint(normals, reach)
+
+
+def top_band(object_points_W: np.ndarray, band: float) -> np.ndarray:
+    """The points within `band` of the object's top (the median height of
+    its highest tenth): an upright block's or peg's top face and the top
+    of its sides, whose outline is its footprint; lower down, the sides
+    the camera sees spread outward with the depth noise."""
+    z = object_points_W[:, 2]
+    top = float(np.median(z[z >= np.percentile(z, 90)]))
+    return object_points_W[np.abs(z - top) <= band]
+
+
+def _signed_area(vertices: np.ndarray) -> float:
+    x, y = vertices[:, 0], vertices[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _polygon_centroid(vertices: np.ndarray) -> np.ndarray:
+    x, y = vertices[:, 0], vertices[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    area = 0.5 * np.sum(cross)
+    if abs(area) < 1e-12:
+        return vertices.mean(axis=0)
+    return np.array([np.sum((x + np.roll(x, -1)) * cross),
+                     np.sum((y + np.roll(y, -1)) * cross)]) / (6.0 * area)
+
+
+def _fit_costs(rim_xy, footprint: Footprint, turns, shifts, margin,
+               intrusion_depth=0.0):
+    """The cost of each (turn, shift) placement of `footprint` (turned
+    about the origin, then moved): the sum of squared shortfalls of the
+    rim points' distances outside it from `margin`. Returns
+    (len(turns), len(shifts)) costs and intrusions (rim points more than
+    `intrusion_depth` inside)."""
+    costs = np.empty((len(turns), len(shifts)))
+    intrusions = np.empty((len(turns), len(shifts)), dtype=np.int64)
+    for i, turn in enumerate(turns):
+        placed = footprint.moved(turn, (0.0, 0.0))
+        # n . (p - shift) - reach for every shift, rim point and edge.
+        along_rim = rim_xy @ placed.normals.T - placed.reach      # (M, K)
+        along_shift = shifts @ placed.normals.T                    # (S, K)
+        distance = np.max(along_rim[np.newaxis]
+                          - along_shift[:, np.newaxis], axis=-1)    # (S, M)
+        shortfall = np.clip(margin - distance, 0.0, None)
+        costs[i] = np.sum(shortfall * shortfall, axis=1)
+        intrusions[i] = np.sum(distance < -intrusion_depth, axis=1)
+    return costs, intrusions
+
+
+def fit_footprint(footprint: Footprint, rim_xy: np.ndarray, *,
+                  max_shift: float, margin: float,
+                  turn_step: float = math.radians(4.0),
+                  shift_step: float = 0.004, intrusion_depth: float = 0.0):
+    """(shift (2,), turn, cost, intrusion): the placement of `footprint`
+    (about the origin; turned by `turn`, then moved by `shift`) that
+    keeps clearest of the rim points `rim_xy`.
+
+    A coarse grid over turns within 45 degrees and shifts within
+    `max_shift`, then a grid a sixth as fine around its best; the cost is
+    the sum of squared shortfalls of each rim point's distance outside
+    the footprint from `margin`, so the rim on every side pushes, and a
+    footprint a little wider than its opening still ends centred in it.
+    Intrusion is the number of rim points more than `intrusion_depth`
+    inside the fitted footprint.
+    """
+    reach = float(np.max(np.linalg.norm(footprint.vertices(), axis=1))
+                  ) + margin
+    rim = rim_xy[np.linalg.norm(rim_xy, axis=1) < reach + max_shift]
+    if rim.shape[0] == 0:
+        return np.zeros(2), 0.0, 0.0, 0
+
+    def grid(half, step):
+        count = int(round(half / step))
+        return np.arange(-count, count + 1) * step
+
+    def search(points, turns, shift_centre, half, step, depth=0.0):
+        offsets = grid(half, step)
+        shifts = shift_centre + np.stack(np.meshgrid(
+            offsets, offsets, indexing="ij"), axis=-1).reshape(-1, 2)
+        shifts = shifts[np.linalg.norm(shifts, axis=1) <= max_shift + 1e-9]
+        costs, intrusions = _fit_costs(points, footprint, turns, shifts,
+                                       margin, depth)
+        i, j = np.unravel_index(np.argmin(costs), costs.shape)
+        return shifts[j], float(turns[i]), float(costs[i, j]), int(
+            intrusions[i, j])
+
+    # The coarse search on one rim point per `shift_step` cell (a coarse
+    # grid needs no finer rim), the fine one on every point within reach
+    # of where the coarse one put the footprint.
+    cells = np.floor(rim / shift_step).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    shift, turn, _, _ = search(rim[first], grid(_MAX_TURN, turn_step),
+                               np.zeros(2), max_shift, shift_step)
+    near = rim[np.linalg.norm(rim - shift, axis=1) < reach + shift_step]
+    near = near if near.shape[0] else rim
+    # Twice finer by six: a square block in a 1.6 mm-a-side square hole
+    # fits turned by at most 3.6 degrees.
+    for refinement in (6, 36):
+        step = turn_step / refinement
+        turns = turn + grid(6 * step, step)
+        shift, turn, cost, intrusion = search(
+            near, turns, shift, shift_step * 6 / refinement,
+            shift_step / refinement, intrusion_depth)
+    return shift, turn, cost, intrusion
+
+
+def insertion_path(X_WO_path, object_centre_W: np.ndarray,
+                   final_centre_W: np.ndarray, final_yaw: float,
+                   bottom_height: float, transfer_bottom: float):
+    """The object's poses: lifted straight up from its start until its
+    bottom is at `transfer_bottom`, carried there to above
+    `final_centre_W` while it turns by `final_yaw` about the vertical, and
+    lowered straight down to it; as many poses as X_WO_path, spread along
+    the way in proportion to distance (a turn counted at 0.1 m a radian),
+    so the path's frame times stay as they are.
+
+    `object_centre_W` is the object's centre (a point fixed in it) at the
+    start, whose bottom is at `bottom_height`.
+    """
+    X_WO0 = X_WO_path[0]
+    count = len(X_WO_path)
+    lift = max(transfer_bottom - bottom_height, 0.0)
+    above_start = object_centre_W + [0.0, 0.0, lift]
+    above_goal = np.array([final_centre_W[0], final_centre_W[1],
+                           above_start[2]])
+    transfer = float(np.linalg.norm(above_goal[:2] - above_start[:2]))
+    lengths = np.array([lift, math.hypot(transfer, 0.1 * final_yaw),
+                        max(above_goal[2] - final_centre_W[2], 0.0)])
+    knots = np.concatenate([[0.0], np.cumsum(lengths)])
+    total = knots[-1]
+    if total <= 0.0:
+        return list(X_WO_path)
+    points = [object_centre_W, above_start, above_goal, final_centre_W]
+    poses = []
+    for k in range(count):
+        distance = total * k / (count - 1)
+        leg = min(int(np.searchsorted(knots, distance, side="right")) - 1, 2)
+        s = ((distance - knots[leg]) / lengths[leg]
+             if lengths[leg] > 0 else 1.0)
+        centre = (1.0 - s) * points[leg] + s * points[leg + 1]
+        turned = final_yaw * (0.0 if leg == 0 else s if leg == 1 else 1.0)
+        R = RotationMatrix.MakeZRotation(turned) @ X_WO0.rotation()
+        # The object frame's origin where the turned centre puts it.
+        origin = centre + R.multiply(
+            X_WO0.rotation().inverse().multiply(
+                X_WO0.translation() - object_centre_W))
+        poses.append(RigidTransform(R, origin))
+    return poses
+
+
+def _sectors(points_xy: np.ndarray, centre_xy: np.ndarray) -> int:
+    """In how many of eight 45-degree sectors around centre_xy points lie."""
+    if points_xy.shape[0] == 0:
+        return 0
+    angles = np.arctan2(points_xy[:, 1] - centre_xy[1],
+                        points_xy[:, 0] - centre_xy[0])
+    return len(np.unique(np.floor((angles + math.pi) / (math.pi / 4))
+                         .astype(int) % 8))
+
+
+def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
+                  X_WO_path, bottom_height: float, config,
+                  top_points_W: np.ndarray | None = None):
+    """(X_WO_path, summary): the path refitted to end in the opening the
+    observation shows around its end, else unchanged (with why in
+    summary["skipped"]).
+
+    `object_points_W` is the object's observed cloud at the path's start
+    (whose bottom is at `bottom_height`), `obstacles_W` the observation
+    less the object, and `config` a FlowGroundingConfig (its `insert_*`
+    fields); the footprint is outlined by `top_points_W` (default: the
+    cloud's `top_band` within `insert_top_band_m`; less noisy points of
+    the same, where the caller has them). The object's move from start to end, its tilt taken out
+    (the object arrives upright, as it stood), puts its footprint at the
+    end; the rim is the observed points within reach of it higher than
+    its final bottom by `insert_rim_tolerance_m` (and below its final top
+    plus `insert_rim_above_m`: not the arm). A fit is made only when the
+    rim surrounds the footprint (points in at least `insert_min_sectors`
+    of eight sectors around it) and the move tilts the object at most
+    `insert_max_tilt_deg`; it is kept when at most `insert_max_intrusion`
+    rim points are left more than `insert_intrusion_depth_m` inside the
+    fitted footprint (the depth noise puts a few a little way in) and the
+    rim hugs it: points within `insert_max_gap_m` outside it in at least
+    `insert_min_sectors` sectors (a tight opening, not a bin).
+    """
+    summary = {"applied": False}
+    if not config.insert_fit or len(X_WO_path) < 2:
+        summary["skipped"] = "off" if not config.insert_fit else "one pose"
+        return X_WO_path, summary
+    if object_points_W.shape[0] < 3 or obstacles_W.shape[0] == 0:
+        summary["skipped"] = "no points"
+        return X_WO_path, summary
+    X_WO0, X_WO_end = X_WO_path[0], X_WO_path[-1]
+    R_move = (X_WO_end.rotation() @ X_WO0.rotation().inverse()).matrix()
+    tilt = math.degrees(_tilt_of(R_move))
+    summary["tilt_deg"] = tilt
+    if tilt > config.insert_max_tilt_deg:
+        summary["skipped"] = "the path tilts the object"
+        return X_WO_path, summary
+    if top_points_W is None:
+        top_points_W = top_band(object_points_W, config.insert_top_band_m)
+    if top_points_W.shape[0] < 3:
+        summary["skipped"] = "no top face"
+        return X_WO_path, summary
+    footprint = footprint_of(top_points_W)
+    centroid = footprint.centroid()
+    # The point of the object followed: over its footprint's centroid (the
+    # cloud's mean leans toward the sides the camera sees).
+    centre = np.array([centroid[0], centroid[1],
+                       float(np.mean(object_points_W[:, 2]))])
+    final_centre = X_WO_end.multiply(X_WO0.inverse().multiply(centre))
+    video_yaw = _yaw_of(R_move)
+    rise = float(final_centre[2] - centre[2])
+    bottom = bottom_height + rise
+    top = float(np.max(object_points_W[:, 2])) + rise
+    # The footprint turned as the video turns it, about its centroid.
+    turned = footprint.moved(0.0, -centroid).moved(video_yaw, (0.0, 0.0))
+    radius = float(np.max(np.linalg.norm(turned.vertices(), axis=1)))
+    centre_xy = final_centre[:2]
+    summary.update(bottom_m=bottom, video_yaw_deg=math.degrees(video_yaw))
+    reach = radius + config.insert_max_shift_m + config.insert_margin_m
+    near = obstacles_W[
+        (np.linalg.norm(obstacles_W[:, :2] - centre_xy, axis=1) < reach)
+        & (obstacles_W[:, 2] > bottom + config.insert_rim_tolerance_m)
+        & (obstacles_W[:, 2] < top + config.insert_rim_above_m)]
+    summary["rim_points"] = int(near.shape[0])
+    if near.shape[0] == 0:
+        summary["skipped"] = "no rim above the object's final bottom"
+        return X_WO_path, summary
+    # One point per cell seen from above: a hole's far wall, seen through
+    # it, would otherwise push harder than its near rim.
+    cells = np.floor(near[:, :2] / config.insert_cell_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    rim = near[first]
+    sectors = _sectors(rim[:, :2], centre_xy)
+    summary["sectors"] = sectors
+    if sectors < config.insert_min_sectors:
+        summary["skipped"] = "no opening around the object's end"
+        return X_WO_path, summary
+    shift, turn, cost, intrusion = fit_footprint(
+        turned, rim[:, :2] - centre_xy,
+        max_shift=config.insert_max_shift_m, margin=config.insert_margin_m,
+        intrusion_depth=config.insert_intrusion_depth_m)
+    summary.update(shift_m=[float(shift[0]), float(shift[1])],
+                   turn_deg=math.degrees(turn), cost=cost,
+                   intrusion=intrusion)
+    if intrusion > config.insert_max_intrusion:
+        summary["skipped"] = (f"the fitted footprint still holds "
+                              f"{intrusion} rim points")
+        return X_WO_path, summary
+    # An opening holds the fitted footprint closely on every side; in a
+    # wide bin, or beside a lone obstacle, the fit drifts to where nothing
+    # is near.
+    fitted = turned.moved(turn, shift)
+    outside = fitted.outside(rim[:, :2] - centre_xy)
+    hugging = rim[(outside > -config.insert_intrusion_depth_m)
+                  & (outside < config.insert_max_gap_m)]
+    hug_sectors = _sectors(hugging[:, :2], centre_xy + shift)
+    summary["hug_sectors"] = hug_sectors
+    if hug_sectors < config.insert_min_sectors:
+        summary["skipped"] = (f"no tight opening: the rim is within "
+                              f"{config.insert_max_gap_m * 1000:.0f} mm of "
+                              f"the fitted footprint in {hug_sectors} of 8 "
+                              f"directions")
+        return X_WO_path, summary
+    # The rim's top where the footprint meets it.
+    distance = np.linalg.norm(rim[:, :2] - (centre_xy + shift), axis=1)
+    ring = rim[distance < radius + 2 * config.insert_margin_m]
+    rim_top = float(np.median(ring[:, 2])) if ring.shape[0] else float(
+        np.median(rim[:, 2]))
+    final_bottom = max(bottom, rim_top - config.insert_depth_m)
+    goal = np.array([centre_xy[0] + shift[0], centre_xy[1] + shift[1],
+                     centre[2] + final_bottom - bottom_height])
+    # Over the rim, and no lower than the video carried it.
+    highest = max(float(X.multiply(X_WO0.inverse().multiply(centre))[2])
+                  for X in X_WO_path) - centre[2] + bottom_height
+    transfer_bottom = max(rim_top + config.insert_entry_clearance_m, highest)
+    path = insertion_path(X_WO_path, centre, goal, video_yaw + turn,
+                          bottom_height, transfer_bottom)
+    summary.update(applied=True, rim_top_m=rim_top,
+                   final_bottom_m=final_bottom,
+                   transfer_bottom_m=transfer_bottom,
+                   tilt_removed_deg=tilt)
+    return path, summary
