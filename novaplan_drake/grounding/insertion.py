@@ -188,15 +188,22 @@ def fit_footprint(footprint: Footprint, rim_xy: np.ndarray, *,
     return shift, turn, cost, intrusion
 
 
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
 def insertion_path(X_WO_path, object_centre_W: np.ndarray,
                    final_centre_W: np.ndarray, final_yaw: float,
                    bottom_height: float, transfer_bottom: float):
     """The object's poses: lifted straight up from its start until its
     bottom is at `transfer_bottom`, carried there to above
     `final_centre_W` while it turns by `final_yaw` about the vertical, and
-    lowered straight down to it; as many poses as X_WO_path, spread along
-    the way in proportion to distance (a turn counted at 0.1 m a radian),
-    so the path's frame times stay as they are.
+    lowered straight down to it; as many poses as X_WO_path (so the
+    path's frame times stay as they are), shared among the three legs in
+    proportion to their lengths (a turn counted at 0.1 m a radian), each
+    leg starting and ending at rest (a minimum-jerk profile: at full speed
+    into the corner between the lift and the transfer, the arm lagged
+    until the differential IK found no solution).
 
     `object_centre_W` is the object's centre (a point fixed in it) at the
     start, whose bottom is at `bottom_height`.
@@ -210,19 +217,28 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
     transfer = float(np.linalg.norm(above_goal[:2] - above_start[:2]))
     lengths = np.array([lift, math.hypot(transfer, 0.1 * final_yaw),
                         max(above_goal[2] - final_centre_W[2], 0.0)])
-    knots = np.concatenate([[0.0], np.cumsum(lengths)])
-    total = knots[-1]
-    if total <= 0.0:
+    if lengths.sum() <= 0.0 or count < 2:
         return list(X_WO_path)
+    # Intervals per leg: in proportion to length, at least one for any
+    # leg with a length; largest remainders take what is left.
+    intervals = count - 1
+    share = lengths / lengths.sum() * intervals
+    per_leg = np.where(lengths > 0, np.maximum(np.floor(share), 1), 0)
+    per_leg = per_leg.astype(int)
+    while per_leg.sum() > intervals:
+        per_leg[np.argmax(per_leg)] -= 1
+    while per_leg.sum() < intervals:
+        per_leg[np.argmax(np.where(lengths > 0, share - per_leg, -np.inf))] += 1
     points = [object_centre_W, above_start, above_goal, final_centre_W]
+    turns = [(0.0, 0.0), (0.0, final_yaw), (final_yaw, final_yaw)]
+    samples = [(0, 0.0)]
+    for leg, n in enumerate(per_leg):
+        samples += [(leg, float(s)) for s in
+                    _min_jerk(np.arange(1, n + 1) / n)] if n else []
     poses = []
-    for k in range(count):
-        distance = total * k / (count - 1)
-        leg = min(int(np.searchsorted(knots, distance, side="right")) - 1, 2)
-        s = ((distance - knots[leg]) / lengths[leg]
-             if lengths[leg] > 0 else 1.0)
+    for leg, s in samples:
         centre = (1.0 - s) * points[leg] + s * points[leg + 1]
-        turned = final_yaw * (0.0 if leg == 0 else s if leg == 1 else 1.0)
+        turned = (1.0 - s) * turns[leg][0] + s * turns[leg][1]
         R = RotationMatrix.MakeZRotation(turned) @ X_WO0.rotation()
         # The object frame's origin where the turned centre puts it.
         origin = centre + R.multiply(

@@ -1,0 +1,236 @@
+"""The insertion fit: a carry that ends in a tight opening is refitted to
+end upright in the opening the observation shows.
+
+A 50.8 mm block stands on a table; a lid 90 mm up has a 54 mm square hole
+(1.6 mm a side, the purple box's), turned 17 degrees. The video's carry
+ends 30 mm off the hole, turned 25 degrees from its sides and tilted 12
+degrees, its bottom 40 mm below the lid's top. Known answers, no
+renderer; the clouds carry a little noise.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from novaplan_drake.flow_grounding import FlowGroundingConfig
+from novaplan_drake.grounding.insertion import (
+    Footprint, fit_footprint, footprint_of, insertion_fit, insertion_path,
+    top_band)
+
+HALF = 0.0254
+START = np.array([0.42, -0.17, 0.0])          # the block's bottom centre
+HOLE = np.array([0.60, 0.10])
+HOLE_HALF = 0.027
+HOLE_YAW = math.radians(-17.0)
+LID_TOP = 0.09
+
+
+def _grid(x, y, z):
+    return np.array(np.meshgrid(x, y, z, indexing="ij")).reshape(3, -1).T
+
+
+def _block_points(seed=0, yaw=math.radians(-2.0)):
+    """Top face and two sides of the upright block, with 1 mm of noise."""
+    face = np.linspace(-HALF, HALF, 26)
+    local = np.vstack([_grid(face, face, [2 * HALF]),
+                       _grid([HALF], face, np.linspace(0, 2 * HALF, 26)),
+                       _grid(face, [HALF], np.linspace(0, 2 * HALF, 26))])
+    R = RotationMatrix.MakeZRotation(yaw).matrix()
+    points = local @ R.T + START
+    return points + np.random.default_rng(seed).normal(0, 0.001,
+                                                       points.shape)
+
+
+def _lid(hole_half=HOLE_HALF, extent=0.07, step=0.0015, seed=1):
+    """The lid's top around the hole, in the hole's frame turned by
+    HOLE_YAW, with the hole's floor far below."""
+    axis = np.arange(-extent, extent + 1e-9, step)
+    local = _grid(axis, axis, [LID_TOP])
+    hole = np.all(np.abs(local[:, :2]) <= hole_half, axis=1)
+    local[hole, 2] = 0.005
+    c, s = math.cos(HOLE_YAW), math.sin(HOLE_YAW)
+    xy = local[:, :2] @ np.array([[c, s], [-s, c]]) + HOLE
+    points = np.column_stack([xy, local[:, 2]])
+    points[:, 2] += np.random.default_rng(seed).normal(0, 0.0005,
+                                                       len(points))
+    return points
+
+
+def _carry(end_xy, end_bottom, yaw_deg=25.0 + math.degrees(HOLE_YAW),
+           tilt_deg=12.0, samples=21):
+    """Object poses (frame at the start's cloud centre, world axes) up,
+    across and down to the given end, turning and tilting on the way."""
+    X_WO0 = RigidTransform(START + [0.0, 0.0, HALF])
+    end = np.array([end_xy[0], end_xy[1], end_bottom + HALF])
+    path = []
+    for k in range(samples):
+        s = k / (samples - 1)
+        p = (1 - s) * X_WO0.translation() + s * end
+        p[2] += 0.05 * math.sin(math.pi * s)
+        R = RotationMatrix(RollPitchYaw(math.radians(tilt_deg) * s, 0.0,
+                                        math.radians(yaw_deg) * s))
+        path.append(RigidTransform(R, p))
+    return path
+
+
+def _block_in_hole_frame(X_WO_path, k=-1):
+    """The true block's bottom centre and yaw in the hole's frame at pose
+    k, moved with the path."""
+    X_WB0 = RigidTransform(RotationMatrix.MakeZRotation(math.radians(-2.0)),
+                           START)
+    X_WB = X_WO_path[k] @ X_WO_path[0].inverse() @ X_WB0
+    X_WH = RigidTransform(RotationMatrix.MakeZRotation(HOLE_YAW),
+                          [HOLE[0], HOLE[1], 0.0])
+    X_HB = X_WH.inverse() @ X_WB
+    return X_HB.translation(), X_HB.rotation()
+
+
+def _fit(path, obstacles=None, config=None, points=None):
+    return insertion_fit(_block_points() if points is None else points,
+                         _lid() if obstacles is None else obstacles, path,
+                         0.0, config or FlowGroundingConfig())
+
+
+def test_a_carry_ending_off_the_hole_is_refitted_into_it():
+    off = HOLE + [0.018, -0.024]        # 30 mm off
+    path, summary = _fit(_carry(off, LID_TOP - 0.04))
+    assert summary["applied"], summary
+    p, R = _block_in_hole_frame(path)
+    assert np.all(np.abs(p[:2]) < 0.001), p
+    # Upright, its sides along the hole's (a square repeats every 90 deg).
+    assert abs(R.matrix()[2, 2] - 1.0) < 1e-9
+    yaw = math.degrees(RollPitchYaw(R).yaw_angle())
+    assert abs((yaw + 45.0) % 90.0 - 45.0) < 1.0, yaw
+    # Released insert_depth_m into the opening.
+    assert p[2] == pytest.approx(LID_TOP - 0.01, abs=0.002)
+    assert summary["tilt_removed_deg"] == pytest.approx(12.0, abs=0.5)
+
+
+def test_the_refitted_path_lifts_crosses_over_the_rim_and_descends():
+    original = _carry(HOLE + [0.02, 0.0], LID_TOP - 0.04)
+    path, summary = _fit(original)
+    assert summary["applied"]
+    assert len(path) == len(original)
+    start = _block_in_hole_frame(path, 0)[0]
+    bottoms = np.array([_block_in_hole_frame(path, k)[0][2]
+                        for k in range(len(path))])
+    assert bottoms[0] == pytest.approx(0.0, abs=1e-9)
+    assert start == pytest.approx(_block_in_hole_frame(original, 0)[0])
+    # Straight up, across over the rim (its top plus the entry clearance),
+    # straight down.
+    end = _block_in_hole_frame(path)[0]
+    for k in range(len(path)):
+        p = _block_in_hole_frame(path, k)[0]
+        if (np.linalg.norm(p[:2] - start[:2]) > 0.001
+                and np.linalg.norm(p[:2] - end[:2]) > 0.001):
+            assert bottoms[k] >= LID_TOP + 0.015 - 0.002, (k, bottoms[k])
+    assert np.all(np.diff(bottoms[-4:]) <= 1e-12)
+    assert np.all(np.diff(bottoms[:4]) >= -1e-12)
+    # Each leg starts and ends at rest: the first and last steps are
+    # short beside the longest.
+    centres = np.array([X.translation() for X in path])
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert steps[0] < 0.3 * steps.max() and steps[-1] < 0.3 * steps.max()
+
+
+def test_a_wide_bin_is_not_a_tight_opening():
+    lid = _lid(hole_half=0.075, extent=0.1)
+    path, summary = _fit(_carry(HOLE + [0.02, 0.0], LID_TOP - 0.04), lid)
+    assert not summary["applied"]
+    assert path[-1].translation()[0] == pytest.approx(
+        _carry(HOLE + [0.02, 0.0], LID_TOP - 0.04)[-1].translation()[0])
+
+
+def test_a_carry_ending_above_everything_is_left_alone():
+    # Onto a tower: nothing near is higher than the object's final bottom.
+    path, summary = _fit(_carry(HOLE, LID_TOP + 0.01))
+    assert not summary["applied"]
+    assert summary["skipped"] == "no rim above the object's final bottom"
+
+
+def test_a_pour_is_left_alone():
+    path, summary = _fit(_carry(HOLE, LID_TOP - 0.04, tilt_deg=60.0))
+    assert not summary["applied"]
+    assert summary["skipped"] == "the path tilts the object"
+
+
+def test_a_bar_beside_the_end_is_not_an_opening():
+    # A rack's arm through a mug's handle: the rim on two sides only.
+    bar = _grid(np.arange(0.5, 0.7, 0.0015), [HOLE[1]], [LID_TOP])
+    path, summary = _fit(_carry(HOLE, LID_TOP - 0.04), bar)
+    assert not summary["applied"]
+    assert summary["skipped"] == "no opening around the object's end"
+
+
+def test_an_opening_smaller_than_the_object_is_refused():
+    lid = _lid(hole_half=0.018)
+    path, summary = _fit(_carry(HOLE, LID_TOP - 0.04), lid)
+    assert not summary["applied"]
+    assert "rim points" in summary["skipped"]
+
+
+def test_the_fit_can_be_turned_off():
+    config = dataclasses.replace(FlowGroundingConfig(), insert_fit=False)
+    original = _carry(HOLE + [0.02, 0.0], LID_TOP - 0.04)
+    path, summary = _fit(original, config=config)
+    assert path is original and summary["skipped"] == "off"
+
+
+def test_the_footprint_ignores_the_noisy_clouds_outliers():
+    points = top_band(_block_points(), 0.003)
+    footprint = footprint_of(points)
+    # The true block's corners and mid-sides lie on its outline, to the
+    # noise's millimetre or two.
+    R = RotationMatrix.MakeZRotation(math.radians(-2.0)).matrix()[:2, :2]
+    outline = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1], [1, 0],
+                        [0, 1], [-1, 0], [0, -1]]) * HALF
+    distance = footprint.outside(outline @ R.T + START[:2])
+    assert np.all(np.abs(distance) < 0.003), distance
+    assert footprint.centroid() == pytest.approx(START[:2], abs=0.001)
+    # Its outside distances: the centre is inside by about a half-side.
+    assert footprint.outside(START[np.newaxis, :2])[0] == pytest.approx(
+        -HALF, abs=0.002)
+
+
+def test_footprint_moves_and_turns():
+    square = Footprint(np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0],
+                                 [0.0, -1.0]]), np.full(4, 0.01))
+    moved = square.moved(math.radians(45.0), (0.1, 0.0))
+    corner = np.array([[0.1 + 0.01 * math.sqrt(2), 0.0]])
+    assert moved.outside(corner)[0] == pytest.approx(0.0, abs=1e-12)
+    assert moved.centroid() == pytest.approx([0.1, 0.0])
+
+
+def test_fit_footprint_centres_a_square_in_a_turned_square_hole():
+    square = Footprint(np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0],
+                                 [0.0, -1.0]]), np.full(4, HALF))
+    rim = _lid()[:, :2]
+    rim = rim[np.linalg.norm(_lid()[:, 2:] - LID_TOP, axis=1) < 0.01]
+    shift, turn, cost, intrusion = fit_footprint(
+        square, rim - (HOLE + [0.02, 0.01]), max_shift=0.045, margin=0.005)
+    assert shift == pytest.approx([-0.02, -0.01], abs=0.0008)
+    assert abs((math.degrees(turn - HOLE_YAW) + 45.0) % 90.0 - 45.0) < 0.8
+    assert intrusion == 0
+
+
+def test_insertion_path_keeps_the_object_frames_offset():
+    # A frame away from the followed centre turns about that centre.
+    X_WO0 = RigidTransform([0.4, 0.0, 0.05])
+    centre = np.array([0.41, 0.0, 0.03])
+    path = insertion_path([X_WO0] * 9, centre, np.array([0.6, 0.1, 0.05]),
+                          math.pi / 2, 0.0, 0.1)
+    X_end = path[-1]
+    moved_centre = X_end.multiply(X_WO0.inverse().multiply(centre))
+    assert moved_centre == pytest.approx([0.6, 0.1, 0.05])
+    assert path[0].translation() == pytest.approx(X_WO0.translation())
+
+
+@pytest.mark.parametrize("field, value", [
+    ("insert_cell_m", 0.0), ("insert_min_sectors", 9),
+    ("insert_max_shift_m", -0.01), ("insert_max_gap_m", -1.0)])
+def test_bad_insertion_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(FlowGroundingConfig(), **{field: value})
