@@ -219,14 +219,17 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
                         max(above_goal[2] - final_centre_W[2], 0.0)])
     if lengths.sum() <= 0.0 or count < 2:
         return list(X_WO_path)
-    # Intervals per leg: in proportion to length, at least one for any
-    # leg with a length; largest remainders take what is left.
+    # Intervals per leg: in proportion to length, at least three (where
+    # there are enough) for any leg with a length, so that it can start
+    # and end at rest; largest remainders take what is left.
     intervals = count - 1
+    legs = int(np.sum(lengths > 0))
+    least = max(1, min(3, intervals // legs))
     share = lengths / lengths.sum() * intervals
-    per_leg = np.where(lengths > 0, np.maximum(np.floor(share), 1), 0)
+    per_leg = np.where(lengths > 0, np.maximum(np.floor(share), least), 0)
     per_leg = per_leg.astype(int)
     while per_leg.sum() > intervals:
-        per_leg[np.argmax(per_leg)] -= 1
+        per_leg[np.argmax(per_leg - share)] -= 1
     while per_leg.sum() < intervals:
         per_leg[np.argmax(np.where(lengths > 0, share - per_leg, -np.inf))] += 1
     points = [object_centre_W, above_start, above_goal, final_centre_W]
