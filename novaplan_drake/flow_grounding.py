@@ -138,7 +138,8 @@ from novaplan_drake.grounding.hand import (
     hand_pixel_speeds,
     hand_rest_after,
 )
-from novaplan_drake.grounding.insertion import insertion_fit, top_band
+from novaplan_drake.grounding.insertion import (
+    across_faces, closes_across_faces, face_axes, insertion_fit, top_band)
 from novaplan_drake.grounding.rigid import (
     ObjectMotionEstimate,
     homogeneous,
@@ -440,6 +441,10 @@ class FlowGroundingConfig:
     insert_max_gap_m: float = 0.006
     # The footprint's outline: the object's points within this of its top.
     insert_top_band_m: float = 0.003
+    # For a refitted insertion, grasps closing level across two faces
+    # (within this) come first: at an angle, closing turns the object in
+    # the hand.
+    insert_grasp_alignment_deg: float = 8.0
 
     # --- the gripper (Robotiq 2F-85, models/robotiq_2f85; as the grasp
     # proposer's AntipodalGraspConfig)
@@ -539,6 +544,7 @@ class FlowGroundingConfig:
                      "insert_depth_m", "insert_max_tilt_deg",
                      "insert_max_intrusion", "insert_intrusion_depth_m",
                      "insert_top_band_m", "insert_max_gap_m",
+                     "insert_grasp_alignment_deg",
                      "reanchor_first_pass_forward_backward_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
@@ -1981,13 +1987,20 @@ def scene_less_object(object_points_W: np.ndarray,
 def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                  X_WO_path, proposer, config: FlowGroundingConfig,
                  arm_model=None, seconds: dict | None = None,
-                 carry_sweep: bool = True) -> GraspChoice:
+                 carry_sweep: bool = True,
+                 face_axes_W=None) -> GraspChoice:
     """The best grasp that works along the whole object path.
 
     The proposer's candidates (best first), each also tried turned half a
     turn about its approach axis (the gripper is symmetric, and the turn
     may suit the wrist better), are checked with check_grasp_along_path;
-    the first that passes is taken.
+    the first that passes is taken. With `face_axes_W` (an insertion's:
+    face_axes' centre and face normals of the object seen from above),
+    each candidate turned to approach straight down and close across two
+    faces about their centre (across_faces) is tried before them all, and
+    of the rest those that
+    close level across faces (closes_across_faces, within
+    `insert_grasp_alignment_deg`) come first.
     """
     X_WO0 = X_WO_path[0]
     with _Stopwatch(seconds, "backend_grasp"):
@@ -1997,6 +2010,9 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     if not candidates:
         return GraspChoice(False, "the grasp proposer found no grasp on the "
                                   "object's points")
+    if face_axes_W is not None:
+        candidates = _across_faces(candidates, X_WO0, face_axes_W) + list(
+            candidates)
     support = support_height(object_points_W, scene_points_W, config)
     obstacles = scene_less_object(object_points_W, scene_points_W, config)
     obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
@@ -2034,7 +2050,13 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                 rejections.append(f"grasp {index}: passed over: {sweep}")
             (swept if sweep else clean).append(
                 (index, candidate, X_OE, width, pregrasp, sweep))
-    for index, candidate, X_OE, width, pregrasp, sweep in clean + swept:
+    order = clean + swept
+    if face_axes_W is not None:
+        R_WO0 = X_WO0.rotation()
+        order.sort(key=lambda item: not closes_across_faces(
+            (R_WO0 @ item[2].rotation()).matrix(), face_axes_W[1],
+            config.insert_grasp_alignment_deg))
+    for index, candidate, X_OE, width, pregrasp, sweep in order:
         why = "" if arm_model is None else check_grasp_along_path(
             X_OE, X_WO_path, width, pregrasp, None, obstacles, support,
             config, arm_model)
@@ -2054,6 +2076,24 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
         False, f"no reachable, collision-free grasp along the object path "
                f"({len(candidates)} candidates; first: {rejections[0]})",
         candidates_checked=checked, rejections=tuple(rejections))
+
+
+def _across_faces(candidates, X_WO0: RigidTransform, faces) -> list:
+    """The candidates turned by across_faces and moved along their closing
+    axis to the faces' centre (the pads close symmetrically about the TCP:
+    off the centre, closing pushes the object aside by as much); scores
+    and widths kept. `faces` is face_axes' (centre, axes)."""
+    centre_xy, axes = faces
+    turned = []
+    for candidate in candidates:
+        X_WE = X_WO0.multiply(candidate.X_OG)
+        R_WE = across_faces(X_WE.rotation().matrix(), axes)
+        p_WE = X_WE.translation()
+        closing = R_WE[:, 1]
+        p_WE = p_WE + float(closing[:2] @ (centre_xy - p_WE[:2])) * closing
+        turned.append(dc.replace(candidate, X_OG=X_WO0.inverse().multiply(
+            RigidTransform(RotationMatrix(R_WE), p_WE))))
+    return turned
 
 
 # ---------------------------------------------------------------------------
@@ -2775,16 +2815,17 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         object_points_W, scene_points_W, config)
     if completed:
         quality["object_cloud_completion"] = completed
-    X_WO_path, inserted = _insertion_fit(
+    X_WO_path, face_axes_W = _insertion_fit(
         observation, masks[0], object_points_W, scene_points_W, X_WO_path,
         config, quality)
-    if not inserted:
+    if face_axes_W is None:
         X_WO_path = _set_down(object_points_W, scene_points_W, X_WO_path,
                               config, quality)
     grasp = select_grasp(
         grasp_points_W, scene_points_W, X_WO_path, proposer, config,
         arm_model, result.seconds,
-        carry_sweep=reference.action.verb in config.carry_sweep_verbs)
+        carry_sweep=reference.action.verb in config.carry_sweep_verbs,
+        face_axes_W=face_axes_W)
     _timed(result.seconds, "grasp", clock)
     quality["grasp"] = {
         "success": grasp.success, "reason": grasp.reason,
@@ -2844,12 +2885,13 @@ def smoothed_object_cloud(observation: Observation,
 
 def _insertion_fit(observation, object_mask_video, object_points_W,
                    scene_points_W, X_WO_path, config, quality):
-    """(path, whether refitted) after insertion_fit, with its summary in
-    quality. The rim is the observation at full resolution near the
-    path's end (the scene cloud's 5 mm voxels are coarser than the
-    opening's clearance)."""
+    """(path, the object's face axes or None) after insertion_fit, with
+    its summary in quality; the axes (face_axes) only where the path was
+    refitted, for a grasp that keeps the object as it stands. The rim is
+    the observation at full resolution near the path's end (the scene
+    cloud's 5 mm voxels are coarser than the opening's clearance)."""
     if not config.insert_fit or scene_points_W.shape[0] == 0:
-        return X_WO_path, False
+        return X_WO_path, None
     bottom = _start_bottom(object_points_W, scene_points_W, config)
     end = X_WO_path[-1].translation()
     rim_W = observation_scene_cloud(observation, end, 0.15, 0.0, stride=1)
@@ -2860,7 +2902,7 @@ def _insertion_fit(observation, object_mask_video, object_points_W,
         object_points_W, rim_W, X_WO_path, bottom, config,
         top_points_W=top_W)
     quality["insertion_fit"] = json_compatible(summary)
-    return X_WO_path, bool(summary["applied"])
+    return X_WO_path, face_axes(top_W) if summary["applied"] else None
 
 
 def _set_down(object_points_W, scene_points_W, X_WO_path, config,

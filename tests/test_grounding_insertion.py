@@ -17,8 +17,8 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from novaplan_drake.flow_grounding import FlowGroundingConfig
 from novaplan_drake.grounding.insertion import (
-    Footprint, fit_footprint, footprint_of, insertion_fit, insertion_path,
-    top_band)
+    Footprint, across_faces, closes_across_faces, face_axes, fit_footprint,
+    footprint_of, insertion_fit, insertion_path, top_band)
 
 HALF = 0.0254
 START = np.array([0.42, -0.17, 0.0])          # the block's bottom centre
@@ -234,3 +234,57 @@ def test_insertion_path_keeps_the_object_frames_offset():
 def test_bad_insertion_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         dataclasses.replace(FlowGroundingConfig(), **{field: value})
+
+
+def test_face_axes_are_the_blocks_face_normals():
+    centre, axes = face_axes(top_band(_block_points(), 0.003))
+    assert centre == pytest.approx(START[:2], abs=0.0015)
+    normal = np.array([math.cos(math.radians(-2.0)),
+                       math.sin(math.radians(-2.0))])
+    angle = math.degrees(math.acos(np.max(np.abs(axes @ normal))))
+    assert angle < 1.5
+
+
+def test_a_grasp_turned_across_the_faces_approaches_down_and_closes_level():
+    axes = np.array([[1.0, 0.0], [0.0, 1.0]])
+    # Closing 33 degrees off the x face normal, tilted 20 degrees.
+    R_WE = (RotationMatrix.MakeZRotation(math.radians(33.0))
+            @ RotationMatrix.MakeXRotation(math.radians(160.0))).matrix()
+    assert not closes_across_faces(R_WE, axes, 8.0)
+    R = across_faces(R_WE, axes)
+    assert np.allclose(R.T @ R, np.eye(3)) and np.linalg.det(R) > 0
+    assert R[:, 2] == pytest.approx([0.0, 0.0, -1.0])
+    assert closes_across_faces(R, axes, 1e-6)
+    # The nearer face normal, the same way round.
+    assert abs(R[:, 1] @ R_WE[:, 1]) > 0.75
+
+
+def test_the_grasp_for_a_refitted_insertion_closes_across_the_faces():
+    from novaplan_drake.flow_grounding import select_grasp
+    from novaplan_drake.backends.protocols import GraspCandidate
+
+    points = _block_points()
+    path = _carry(HOLE, LID_TOP - 0.04, tilt_deg=0.0)
+    X_WO0 = path[0]
+    # One candidate, from above but 33 degrees off the faces, 2 mm off
+    # the centre along its closing axis.
+    R_WE = (RotationMatrix.MakeZRotation(math.radians(33.0))
+            @ RotationMatrix.MakeXRotation(math.pi))
+    p_WE = START + [0.0, 0.0, 0.035] + R_WE.col(1) * 0.002
+
+    class Proposer:
+        def propose_grasps(self, object_points_F, scene_points_F=None, *,
+                           X_FO=None, max_grasps=20):
+            X_OG = X_WO0.inverse() @ RigidTransform(R_WE, p_WE)
+            return [GraspCandidate(X_OG=X_OG, score=1.0, opening=0.06)]
+
+    table = _grid(np.arange(0.3, 0.55, 0.005), np.arange(-0.3, -0.05, 0.005),
+                  [0.0])
+    faces = face_axes(top_band(points, 0.003))
+    choice = select_grasp(points, table, path, Proposer(),
+                          FlowGroundingConfig(), face_axes_W=faces)
+    assert choice.success, choice.reason
+    R = (X_WO0 @ choice.X_OE).rotation().matrix()
+    assert closes_across_faces(R, faces[1], 1.0)
+    p = (X_WO0 @ choice.X_OE).translation()
+    assert abs(R[:2, 1] @ (p[:2] - START[:2])) < 0.0015

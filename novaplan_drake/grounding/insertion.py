@@ -21,6 +21,7 @@ calls `insertion_fit` before its set-down check.
 import dataclasses as dc
 import math
 
+import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
@@ -249,6 +250,46 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
                 X_WO0.translation() - object_centre_W))
         poses.append(RigidTransform(R, origin))
     return poses
+
+
+def face_axes(top_points_W: np.ndarray):
+    """(centre (2,), axes (2, 2)): the centre and unit horizontal axes of
+    the smallest rectangle around the object's top seen from above (a
+    block's or a square peg's face normals; for a round peg any two)."""
+    xy = np.ascontiguousarray(top_points_W[:, :2], dtype=np.float32)
+    (cx, cy), (_, _), angle = cv2.minAreaRect(xy)
+    a = math.radians(angle)
+    return np.array([cx, cy], dtype=np.float64), np.array(
+        [[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+
+
+def closes_across_faces(R_WE: np.ndarray, axes: np.ndarray,
+                        tolerance_deg: float) -> bool:
+    """Whether a gripper at R_WE closes (its y axis) level and within
+    `tolerance_deg` of one of `axes`: its pads then meet two faces flat
+    and leave the object where it stood; closing at an angle to them
+    turns the object in the hand (insertion seed 0: 33 degrees off a face
+    normal) and the fit no longer holds."""
+    closing = R_WE[:, 1]
+    level = math.degrees(math.asin(min(abs(float(closing[2])), 1.0)))
+    if level > tolerance_deg:
+        return False
+    horizontal = closing[:2] / max(np.linalg.norm(closing[:2]), 1e-12)
+    best = float(np.max(np.abs(axes @ horizontal)))
+    return math.degrees(math.acos(min(best, 1.0))) <= tolerance_deg
+
+
+def across_faces(R_WE: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """The gripper rotation nearest R_WE that approaches straight down and
+    closes along the one of `axes` (either way) nearest its closing axis
+    (the y axis; x = y cross z)."""
+    closing = R_WE[:, 1]
+    along = axes @ closing[:2]
+    k = int(np.argmax(np.abs(along)))
+    y = np.array([axes[k, 0], axes[k, 1], 0.0]) * (1.0 if along[k] >= 0
+                                                   else -1.0)
+    z = np.array([0.0, 0.0, -1.0])
+    return np.column_stack([np.cross(y, z), y, z])
 
 
 def _sectors(points_xy: np.ndarray, centre_xy: np.ndarray) -> int:
