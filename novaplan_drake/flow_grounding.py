@@ -432,7 +432,7 @@ class FlowGroundingConfig:
     insert_margin_m: float = 0.005
     insert_cell_m: float = 0.0015
     insert_entry_clearance_m: float = 0.015
-    insert_depth_m: float = 0.01
+    insert_depth_m: float = 0.015
     insert_max_tilt_deg: float = 25.0
     insert_max_intrusion: int = 5
     insert_intrusion_depth_m: float = 0.003

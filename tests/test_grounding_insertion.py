@@ -104,8 +104,8 @@ def test_a_carry_ending_off_the_hole_is_refitted_into_it():
     assert abs(R.matrix()[2, 2] - 1.0) < 1e-9
     yaw = math.degrees(RollPitchYaw(R).yaw_angle())
     assert abs((yaw + 45.0) % 90.0 - 45.0) < 1.0, yaw
-    # Released insert_depth_m into the opening.
-    assert p[2] == pytest.approx(LID_TOP - 0.01, abs=0.002)
+    # Released insert_depth_m (15 mm) into the opening.
+    assert p[2] == pytest.approx(LID_TOP - 0.015, abs=0.002)
     assert summary["tilt_removed_deg"] == pytest.approx(12.0, abs=0.5)
 
 
@@ -133,7 +133,9 @@ def test_the_refitted_path_lifts_crosses_over_the_rim_and_descends():
     # short beside the longest.
     centres = np.array([X.translation() for X in path])
     steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
-    assert steps[0] < 0.3 * steps.max() and steps[-1] < 0.3 * steps.max()
+    assert steps[0] < 0.5 * steps.max() and steps[-1] < 0.5 * steps.max()
+    # It waits over the opening before it goes down.
+    assert np.sum(steps < 1e-9) >= 2
 
 
 def test_a_wide_bin_is_not_a_tight_opening():

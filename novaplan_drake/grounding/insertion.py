@@ -195,16 +195,22 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 
 def insertion_path(X_WO_path, object_centre_W: np.ndarray,
                    final_centre_W: np.ndarray, final_yaw: float,
-                   bottom_height: float, transfer_bottom: float):
+                   bottom_height: float, transfer_bottom: float, *,
+                   descent_weight: float = 4.0, dwell_intervals: int = 3):
     """The object's poses: lifted straight up from its start until its
     bottom is at `transfer_bottom`, carried there to above
-    `final_centre_W` while it turns by `final_yaw` about the vertical, and
-    lowered straight down to it; as many poses as X_WO_path (so the
-    path's frame times stay as they are), shared among the three legs in
-    proportion to their lengths (a turn counted at 0.1 m a radian), each
-    leg starting and ending at rest (a minimum-jerk profile: at full speed
-    into the corner between the lift and the transfer, the arm lagged
-    until the differential IK found no solution).
+    `final_centre_W` while it turns by `final_yaw` about the vertical,
+    held there `dwell_intervals` intervals, and lowered straight down to
+    it; as many poses as X_WO_path (so the path's frame times stay as
+    they are). The moving legs share the intervals in proportion to their
+    lengths (a turn counted at 0.1 m a radian, the descent
+    `descent_weight` times over: slowly into the opening), each starting
+    and ending at rest (a minimum-jerk profile: at full speed into the
+    corner between the lift and the transfer, the arm lagged until the
+    differential IK found no solution). The dwell lets the arm settle
+    over the opening: coming straight off the transfer, the yellow block
+    met the hole's edge 2-4 mm off and turned in the hand (insertion
+    seed 0).
 
     `object_centre_W` is the object's centre (a point fixed in it) at the
     start, whose bottom is at `bottom_height`.
@@ -216,15 +222,19 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
     above_goal = np.array([final_centre_W[0], final_centre_W[1],
                            above_start[2]])
     transfer = float(np.linalg.norm(above_goal[:2] - above_start[:2]))
+    descent = max(above_goal[2] - final_centre_W[2], 0.0)
     lengths = np.array([lift, math.hypot(transfer, 0.1 * final_yaw),
-                        max(above_goal[2] - final_centre_W[2], 0.0)])
+                        descent_weight * descent])
     if lengths.sum() <= 0.0 or count < 2:
         return list(X_WO_path)
     # Intervals per leg: in proportion to length, at least three (where
     # there are enough) for any leg with a length, so that it can start
-    # and end at rest; largest remainders take what is left.
+    # and end at rest; largest remainders take what is left. The dwell
+    # only where that leaves every moving leg its three.
     intervals = count - 1
     legs = int(np.sum(lengths > 0))
+    dwell = dwell_intervals if intervals - dwell_intervals >= 3 * legs else 0
+    intervals -= dwell
     least = max(1, min(3, intervals // legs))
     share = lengths / lengths.sum() * intervals
     per_leg = np.where(lengths > 0, np.maximum(np.floor(share), least), 0)
@@ -232,13 +242,19 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
     while per_leg.sum() > intervals:
         per_leg[np.argmax(per_leg - share)] -= 1
     while per_leg.sum() < intervals:
-        per_leg[np.argmax(np.where(lengths > 0, share - per_leg, -np.inf))] += 1
-    points = [object_centre_W, above_start, above_goal, final_centre_W]
-    turns = [(0.0, 0.0), (0.0, final_yaw), (final_yaw, final_yaw)]
+        per_leg[np.argmax(np.where(lengths > 0, share - per_leg,
+                                   -np.inf))] += 1
+    # Legs: lift, transfer, dwell (no motion), descent.
+    points = [object_centre_W, above_start, above_goal, above_goal,
+              final_centre_W]
+    turns = [(0.0, 0.0), (0.0, final_yaw), (final_yaw, final_yaw),
+             (final_yaw, final_yaw)]
+    per_leg = [per_leg[0], per_leg[1], dwell, per_leg[2]]
     samples = [(0, 0.0)]
     for leg, n in enumerate(per_leg):
-        samples += [(leg, float(s)) for s in
-                    _min_jerk(np.arange(1, n + 1) / n)] if n else []
+        if n:
+            samples += [(leg, float(s)) for s in
+                        _min_jerk(np.arange(1, n + 1) / n)]
     poses = []
     for leg, s in samples:
         centre = (1.0 - s) * points[leg] + s * points[leg + 1]
