@@ -2902,7 +2902,12 @@ def _insertion_fit(observation, object_mask_video, object_points_W,
         object_points_W, rim_W, X_WO_path, bottom, config,
         top_points_W=top_W)
     quality["insertion_fit"] = json_compatible(summary)
-    return X_WO_path, face_axes(top_W) if summary["applied"] else None
+    if not summary["applied"]:
+        return X_WO_path, None
+    # The grasp closes about the centre the fit placed, so that the pads
+    # put the object there in the hand.
+    _, axes = face_axes(top_W)
+    return X_WO_path, (np.array(summary["footprint_centroid"]), axes)
 
 
 def _set_down(object_points_W, scene_points_W, X_WO_path, config,

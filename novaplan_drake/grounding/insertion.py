@@ -364,6 +364,7 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
         return X_WO_path, summary
     footprint = footprint_of(top_points_W)
     centroid = footprint.centroid()
+    summary["footprint_centroid"] = [float(centroid[0]), float(centroid[1])]
     # The point of the object followed: over its footprint's centroid (the
     # cloud's mean leans toward the sides the camera sees).
     centre = np.array([centroid[0], centroid[1],
