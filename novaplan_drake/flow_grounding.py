@@ -445,6 +445,14 @@ class FlowGroundingConfig:
     # (within this) come first: at an angle, closing turns the object in
     # the hand.
     insert_grasp_alignment_deg: float = 8.0
+    # The refitted path's pace (insertion_path): mean speeds of its legs
+    # (each from rest to rest), the wait over the opening, and how often
+    # it is sampled, all in execution time.
+    insert_lift_speed_m_s: float = 0.08
+    insert_transfer_speed_m_s: float = 0.12
+    insert_descent_speed_m_s: float = 0.015
+    insert_dwell_s: float = 1.0
+    insert_sample_s: float = 0.1
 
     # --- the gripper (Robotiq 2F-85, models/robotiq_2f85; as the grasp
     # proposer's AntipodalGraspConfig)
@@ -544,10 +552,15 @@ class FlowGroundingConfig:
                      "insert_depth_m", "insert_max_tilt_deg",
                      "insert_max_intrusion", "insert_intrusion_depth_m",
                      "insert_top_band_m", "insert_max_gap_m",
-                     "insert_grasp_alignment_deg",
+                     "insert_grasp_alignment_deg", "insert_dwell_s",
                      "reanchor_first_pass_forward_backward_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
+        for name in ("insert_lift_speed_m_s", "insert_transfer_speed_m_s",
+                     "insert_descent_speed_m_s", "insert_sample_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FlowGroundingConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
         if not self.insert_cell_m > 0:
             raise ValueError(f"FlowGroundingConfig.insert_cell_m must be "
@@ -2154,7 +2167,8 @@ def grasp_carry_path(X_WE_carry, carry_frames, fps: float, grasp: GraspChoice,
     X_WE_carry[k] is the TCP at video frame carry_frames[k]; the first is
     the grasp. Pre-grasp (t = 0, gripper open), approach, dwell while the
     gripper closes, the carry at the video's pace times the time scale,
-    dwell while it opens, retreat.
+    dwell while it opens, retreat. A fractional carry frame (a refitted
+    insertion's own pace) is no video frame: its path frame is -1.
     """
     X_WE_grasp = X_WE_carry[0]
     X_WE_pre = _approach_pose(X_WE_grasp, config.approach_distance_m)
@@ -2169,8 +2183,9 @@ def grasp_carry_path(X_WE_carry, carry_frames, fps: float, grasp: GraspChoice,
     carry_start = close_time + config.close_duration_s
     path.add(carry_start, X_WE_grasp)
     for k in range(1, len(X_WE_carry)):
+        frame = float(carry_frames[k])
         path.add(carry_start + scale * (frame_times[k] - frame_times[0]),
-                 X_WE_carry[k], int(carry_frames[k]))
+                 X_WE_carry[k], int(frame) if frame.is_integer() else -1)
     open_time = path.times[-1]
     path.add(open_time + config.open_duration_s, X_WE_carry[-1])
     path.add_segment(X_WE_carry[-1],
@@ -2815,9 +2830,14 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         object_points_W, scene_points_W, config)
     if completed:
         quality["object_cloud_completion"] = completed
-    X_WO_path, face_axes_W = _insertion_fit(
+    video_frames = frames
+    X_WO_path, times_s, face_axes_W = _insertion_fit(
         observation, masks[0], object_points_W, scene_points_W, X_WO_path,
         config, quality)
+    if times_s is not None:
+        # The refitted path keeps its own pace: as (fractional) frames at
+        # the video's rate, which the carry plays config.time_scale slower.
+        frames = frames[0] + times_s * video.fps / config.time_scale
     if face_axes_W is None:
         X_WO_path = _set_down(object_points_W, scene_points_W, X_WO_path,
                               config, quality)
@@ -2841,7 +2861,7 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
     times, X_WE, gripper, path_frames, scale = grasp_carry_path(
         X_WE_carry, frames, video.fps, grasp, config)
     quality.update({
-        "frame_indices": [int(k) for k in frames],
+        "frame_indices": [int(k) for k in video_frames],
         "path_frame_indices": path_frames, "time_scale": scale,
         "fps": float(video.fps)})
     return GroundedMotion(
@@ -2885,29 +2905,31 @@ def smoothed_object_cloud(observation: Observation,
 
 def _insertion_fit(observation, object_mask_video, object_points_W,
                    scene_points_W, X_WO_path, config, quality):
-    """(path, the object's face axes or None) after insertion_fit, with
-    its summary in quality; the axes (face_axes) only where the path was
-    refitted, for a grasp that keeps the object as it stands. The rim is
+    """(path, times_s or None, (centre, face axes) or None) after
+    insertion_fit, with its summary in quality; the centre and axes only
+    where the path was refitted, for a grasp that keeps the object as it
+    stands. The rim is
     the observation at full resolution near the path's end (the scene
     cloud's 5 mm voxels are coarser than the opening's clearance)."""
     if not config.insert_fit or scene_points_W.shape[0] == 0:
-        return X_WO_path, None
+        return X_WO_path, None, None
     bottom = _start_bottom(object_points_W, scene_points_W, config)
     end = X_WO_path[-1].translation()
     rim_W = observation_scene_cloud(observation, end, 0.15, 0.0, stride=1)
     rim_W = scene_less_object(object_points_W, rim_W, config)
     top_W = top_band(smoothed_object_cloud(observation, object_mask_video),
                      config.insert_top_band_m)
-    X_WO_path, summary = insertion_fit(
+    X_WO_path, times_s, summary = insertion_fit(
         object_points_W, rim_W, X_WO_path, bottom, config,
         top_points_W=top_W)
     quality["insertion_fit"] = json_compatible(summary)
     if not summary["applied"]:
-        return X_WO_path, None
+        return X_WO_path, None, None
     # The grasp closes about the centre the fit placed, so that the pads
     # put the object there in the hand.
     _, axes = face_axes(top_W)
-    return X_WO_path, (np.array(summary["footprint_centroid"]), axes)
+    return X_WO_path, times_s, (np.array(summary["footprint_centroid"]),
+                                axes)
 
 
 def _set_down(object_points_W, scene_points_W, X_WO_path, config,

@@ -89,9 +89,14 @@ def _block_in_hole_frame(X_WO_path, k=-1):
 
 
 def _fit(path, obstacles=None, config=None, points=None):
-    return insertion_fit(_block_points() if points is None else points,
+    """(path, summary) of insertion_fit (its times checked here)."""
+    path, times, summary = insertion_fit(_block_points() if points is None else points,
                          _lid() if obstacles is None else obstacles, path,
                          0.0, config or FlowGroundingConfig())
+    assert (times is None) == (not summary["applied"])
+    if times is not None:
+        assert len(times) == len(path) and np.all(np.diff(times) > 0)
+    return path, summary
 
 
 def test_a_carry_ending_off_the_hole_is_refitted_into_it():
@@ -113,7 +118,6 @@ def test_the_refitted_path_lifts_crosses_over_the_rim_and_descends():
     original = _carry(HOLE + [0.02, 0.0], LID_TOP - 0.04)
     path, summary = _fit(original)
     assert summary["applied"]
-    assert len(path) == len(original)
     start = _block_in_hole_frame(path, 0)[0]
     bottoms = np.array([_block_in_hole_frame(path, k)[0][2]
                         for k in range(len(path))])
@@ -222,8 +226,10 @@ def test_insertion_path_keeps_the_object_frames_offset():
     # A frame away from the followed centre turns about that centre.
     X_WO0 = RigidTransform([0.4, 0.0, 0.05])
     centre = np.array([0.41, 0.0, 0.03])
-    path = insertion_path([X_WO0] * 9, centre, np.array([0.6, 0.1, 0.05]),
-                          math.pi / 2, 0.0, 0.1)
+    path, times = insertion_path(X_WO0, centre, np.array([0.6, 0.1, 0.05]),
+                                 math.pi / 2, 0.0, 0.1,
+                                 FlowGroundingConfig())
+    assert len(times) == len(path) and np.all(np.diff(times) > 0)
     X_end = path[-1]
     moved_centre = X_end.multiply(X_WO0.inverse().multiply(centre))
     assert moved_centre == pytest.approx([0.6, 0.1, 0.05])

@@ -193,68 +193,52 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def insertion_path(X_WO_path, object_centre_W: np.ndarray,
+def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
                    final_centre_W: np.ndarray, final_yaw: float,
-                   bottom_height: float, transfer_bottom: float, *,
-                   descent_weight: float = 4.0, dwell_intervals: int = 3):
-    """The object's poses: lifted straight up from its start until its
-    bottom is at `transfer_bottom`, carried there to above
+                   bottom_height: float, transfer_bottom: float, config):
+    """(poses, times_s): the object lifted straight up from X_WO0 until
+    its bottom is at `transfer_bottom`, carried there to above
     `final_centre_W` while it turns by `final_yaw` about the vertical,
-    held there `dwell_intervals` intervals, and lowered straight down to
-    it; as many poses as X_WO_path (so the path's frame times stay as
-    they are). The moving legs share the intervals in proportion to their
-    lengths (a turn counted at 0.1 m a radian, the descent
-    `descent_weight` times over: slowly into the opening), each starting
-    and ending at rest (a minimum-jerk profile: at full speed into the
-    corner between the lift and the transfer, the arm lagged until the
-    differential IK found no solution). The dwell lets the arm settle
-    over the opening: coming straight off the transfer, the yellow block
-    met the hole's edge 2-4 mm off and turned in the hand (insertion
-    seed 0).
+    held there `insert_dwell_s`, and lowered straight down to it; each
+    moving leg at its own mean speed (`insert_lift_speed_m_s`,
+    `insert_transfer_speed_m_s`, a turn counted at 0.1 m a radian;
+    `insert_descent_speed_m_s`, slowly into the opening) from rest to
+    rest (a minimum-jerk profile), sampled every `insert_sample_s` of
+    execution time. The path leaves the video's pace: off its frames,
+    the yellow block's transfer reached 0.5 m/s and its descent, straight
+    off it, met the hole's edge 2 mm off, turned 1.5 degrees, and the
+    block turned in the hand (insertion seed 2); with no dwell, the arm
+    had not settled over the opening.
 
     `object_centre_W` is the object's centre (a point fixed in it) at the
     start, whose bottom is at `bottom_height`.
     """
-    X_WO0 = X_WO_path[0]
-    count = len(X_WO_path)
     lift = max(transfer_bottom - bottom_height, 0.0)
     above_start = object_centre_W + [0.0, 0.0, lift]
     above_goal = np.array([final_centre_W[0], final_centre_W[1],
                            above_start[2]])
-    transfer = float(np.linalg.norm(above_goal[:2] - above_start[:2]))
-    descent = max(above_goal[2] - final_centre_W[2], 0.0)
-    lengths = np.array([lift, math.hypot(transfer, 0.1 * final_yaw),
-                        descent_weight * descent])
-    if lengths.sum() <= 0.0 or count < 2:
-        return list(X_WO_path)
-    # Intervals per leg: in proportion to length, at least three (where
-    # there are enough) for any leg with a length, so that it can start
-    # and end at rest; largest remainders take what is left. The dwell
-    # only where that leaves every moving leg its three.
-    intervals = count - 1
-    legs = int(np.sum(lengths > 0))
-    dwell = dwell_intervals if intervals - dwell_intervals >= 3 * legs else 0
-    intervals -= dwell
-    least = max(1, min(3, intervals // legs))
-    share = lengths / lengths.sum() * intervals
-    per_leg = np.where(lengths > 0, np.maximum(np.floor(share), least), 0)
-    per_leg = per_leg.astype(int)
-    while per_leg.sum() > intervals:
-        per_leg[np.argmax(per_leg - share)] -= 1
-    while per_leg.sum() < intervals:
-        per_leg[np.argmax(np.where(lengths > 0, share - per_leg,
-                                   -np.inf))] += 1
+    transfer = math.hypot(float(np.linalg.norm(above_goal[:2]
+                                               - above_start[:2])),
+                          0.1 * final_yaw)
+    descent = max(float(above_goal[2] - final_centre_W[2]), 0.0)
     # Legs: lift, transfer, dwell (no motion), descent.
     points = [object_centre_W, above_start, above_goal, above_goal,
               final_centre_W]
     turns = [(0.0, 0.0), (0.0, final_yaw), (final_yaw, final_yaw),
              (final_yaw, final_yaw)]
-    per_leg = [per_leg[0], per_leg[1], dwell, per_leg[2]]
-    samples = [(0, 0.0)]
-    for leg, n in enumerate(per_leg):
-        if n:
-            samples += [(leg, float(s)) for s in
-                        _min_jerk(np.arange(1, n + 1) / n)]
+    durations = [lift / config.insert_lift_speed_m_s,
+                 transfer / config.insert_transfer_speed_m_s,
+                 config.insert_dwell_s,
+                 descent / config.insert_descent_speed_m_s]
+    samples, times = [(0, 0.0)], [0.0]
+    for leg, duration in enumerate(durations):
+        if duration <= 0.0:
+            continue
+        n = max(int(math.ceil(duration / config.insert_sample_s)), 2)
+        start = times[-1]
+        for k in range(1, n + 1):
+            samples.append((leg, float(_min_jerk(np.array(k / n)))))
+            times.append(start + duration * k / n)
     poses = []
     for leg, s in samples:
         centre = (1.0 - s) * points[leg] + s * points[leg + 1]
@@ -265,7 +249,7 @@ def insertion_path(X_WO_path, object_centre_W: np.ndarray,
             X_WO0.rotation().inverse().multiply(
                 X_WO0.translation() - object_centre_W))
         poses.append(RigidTransform(R, origin))
-    return poses
+    return poses, np.array(times)
 
 
 def face_axes(top_points_W: np.ndarray):
@@ -321,9 +305,10 @@ def _sectors(points_xy: np.ndarray, centre_xy: np.ndarray) -> int:
 def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                   X_WO_path, bottom_height: float, config,
                   top_points_W: np.ndarray | None = None):
-    """(X_WO_path, summary): the path refitted to end in the opening the
-    observation shows around its end, else unchanged (with why in
-    summary["skipped"]).
+    """(X_WO_path, times_s, summary): the path refitted to end in the
+    opening the observation shows around its end, with its own execution
+    times (seconds from the grasp; insertion_path), else unchanged with
+    times_s None (and why in summary["skipped"]).
 
     `object_points_W` is the object's observed cloud at the path's start
     (whose bottom is at `bottom_height`), `obstacles_W` the observation
@@ -346,22 +331,22 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     summary = {"applied": False}
     if not config.insert_fit or len(X_WO_path) < 2:
         summary["skipped"] = "off" if not config.insert_fit else "one pose"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     if object_points_W.shape[0] < 3 or obstacles_W.shape[0] == 0:
         summary["skipped"] = "no points"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     X_WO0, X_WO_end = X_WO_path[0], X_WO_path[-1]
     R_move = (X_WO_end.rotation() @ X_WO0.rotation().inverse()).matrix()
     tilt = math.degrees(_tilt_of(R_move))
     summary["tilt_deg"] = tilt
     if tilt > config.insert_max_tilt_deg:
         summary["skipped"] = "the path tilts the object"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     if top_points_W is None:
         top_points_W = top_band(object_points_W, config.insert_top_band_m)
     if top_points_W.shape[0] < 3:
         summary["skipped"] = "no top face"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     footprint = footprint_of(top_points_W)
     centroid = footprint.centroid()
     summary["footprint_centroid"] = [float(centroid[0]), float(centroid[1])]
@@ -387,7 +372,7 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     summary["rim_points"] = int(near.shape[0])
     if near.shape[0] == 0:
         summary["skipped"] = "no rim above the object's final bottom"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     # One point per cell seen from above: a hole's far wall, seen through
     # it, would otherwise push harder than its near rim.
     cells = np.floor(near[:, :2] / config.insert_cell_m).astype(np.int64)
@@ -397,7 +382,7 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     summary["sectors"] = sectors
     if sectors < config.insert_min_sectors:
         summary["skipped"] = "no opening around the object's end"
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     shift, turn, cost, intrusion = fit_footprint(
         turned, rim[:, :2] - centre_xy,
         max_shift=config.insert_max_shift_m, margin=config.insert_margin_m,
@@ -408,7 +393,7 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     if intrusion > config.insert_max_intrusion:
         summary["skipped"] = (f"the fitted footprint still holds "
                               f"{intrusion} rim points")
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     # An opening holds the fitted footprint closely on every side; in a
     # wide bin, or beside a lone obstacle, the fit drifts to where nothing
     # is near.
@@ -423,7 +408,7 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                               f"{config.insert_max_gap_m * 1000:.0f} mm of "
                               f"the fitted footprint in {hug_sectors} of 8 "
                               f"directions")
-        return X_WO_path, summary
+        return X_WO_path, None, summary
     # The rim's top where the footprint meets it.
     distance = np.linalg.norm(rim[:, :2] - (centre_xy + shift), axis=1)
     ring = rim[distance < radius + 2 * config.insert_margin_m]
@@ -436,10 +421,10 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     highest = max(float(X.multiply(X_WO0.inverse().multiply(centre))[2])
                   for X in X_WO_path) - centre[2] + bottom_height
     transfer_bottom = max(rim_top + config.insert_entry_clearance_m, highest)
-    path = insertion_path(X_WO_path, centre, goal, video_yaw + turn,
-                          bottom_height, transfer_bottom)
+    path, times = insertion_path(X_WO0, centre, goal, video_yaw + turn,
+                                 bottom_height, transfer_bottom, config)
     summary.update(applied=True, rim_top_m=rim_top,
                    final_bottom_m=final_bottom,
                    transfer_bottom_m=transfer_bottom,
                    tilt_removed_deg=tilt)
-    return path, summary
+    return path, times, summary
