@@ -756,6 +756,24 @@ def test_carry_slows_down_to_the_speed_limit():
     assert len(X_WE) == len(times) == len(frames)
 
 
+def test_fractional_carry_frames_keep_their_times_but_are_no_video_frames():
+    """A refitted insertion's own pace: fractional frames time the carry
+    (at the time scale) and label no video frame."""
+    config = FlowGroundingConfig()
+    poses = [RigidTransform(TOP_DOWN, [0.5 + 0.002 * k, 0.0, 0.1])
+             for k in range(4)]
+    grasp = GraspChoice(True, "", width=0.05, pregrasp_opening=0.06)
+    carry_frames = np.array([10.0, 10.25, 10.5, 11.0])
+    times, X_WE, gripper, frames, scale = grasp_carry_path(
+        poses, carry_frames, 16.0, grasp, config)
+    # The grasp, the dwell while the gripper closes, then the carry.
+    start = frames.index(10) + 1
+    assert frames[start + 1:start + 4] == [-1, -1, 11]
+    assert [times[start + k] - times[start] for k in (1, 3)] == (
+        pytest.approx([config.time_scale * 0.25 / 16.0,
+                       config.time_scale * 1.0 / 16.0]))
+
+
 def test_push_points_the_closed_gripper_along_the_push():
     """The push keeps the gripper closed, x along the push, F on the tip."""
     config = FlowGroundingConfig()
