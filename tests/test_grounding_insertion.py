@@ -296,3 +296,29 @@ def test_the_grasp_for_a_refitted_insertion_closes_across_the_faces():
     assert closes_across_faces(R, faces[1], 1.0)
     p = (X_WO0 @ choice.X_OE).translation()
     assert abs(R[:2, 1] @ (p[:2] - START[:2])) < 0.0015
+
+
+def test_the_smoothed_object_cloud_has_a_third_of_the_noise():
+    from novaplan_drake.flow_grounding import smoothed_object_cloud
+    from novaplan_drake.types import CameraIntrinsics, Observation
+
+    # A camera 0.8 m above a flat top, looking straight down (optical z
+    # along world -z); the object's mask a 40 x 40 pixel square.
+    intrinsics = CameraIntrinsics(width=160, height=120, fx=300.0, fy=300.0,
+                                  cx=80.0, cy=60.0)
+    depth = np.full((120, 160), 0.8, np.float32)
+    noisy = depth + np.random.default_rng(3).normal(
+        0, 0.003, depth.shape).astype(np.float32)
+    noisy[0, 0] = np.nan
+    X_WC = RigidTransform(RotationMatrix.MakeXRotation(math.pi),
+                          [0.5, 0.0, 0.8])
+    observation = Observation(rgb=np.zeros((120, 160, 3), np.uint8),
+                              depth=noisy, intrinsics=intrinsics, X_WC=X_WC)
+    mask = np.zeros((120, 160), bool)
+    mask[40:80, 60:100] = True
+    points = smoothed_object_cloud(observation, mask)
+    assert points.shape == (1600, 3)
+    assert np.mean(points[:, 2]) == pytest.approx(0.0, abs=0.001)
+    assert np.std(points[:, 2]) < 0.003 / 2.0
+    # Only the mask's pixels, at their own places.
+    assert np.all(np.abs(points[:, 0] - 0.5) < 0.8 * 21 / 300.0)
