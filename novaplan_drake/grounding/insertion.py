@@ -10,12 +10,16 @@ lid, a pocket, a board's hole), the opening is in the observation, seen
 before the motion: the rim's cells. The fit moves and turns the object's
 upright footprint (its observed cloud at the start, seen from above) to
 where it keeps clear of the rim (`fit_footprint`), and the path becomes a
-lift to above the rim, a transfer there, and a straight descent into the
-opening (`insertion_path`); the object is released a little way in, where
-the opening's walls guide it.
+lift to above the rim, a transfer there, a wait while the arm settles, and
+a slow straight descent into the opening, at its own pace
+(`insertion_path`); the object is released part way in, where the
+opening's walls guide it. The grasp for it closes across two of the
+object's faces about the centre the fit placed (`face_axes`,
+`across_faces`): closing at an angle to them turns the object in the hand.
 
 Pure functions of the observation's points and the path; the grounding
-calls `insertion_fit` before its set-down check.
+calls `insertion_fit` before its set-down check, and leaves the set-down
+out where the fit applies.
 """
 
 import dataclasses as dc
@@ -93,11 +97,6 @@ def top_band(object_points_W: np.ndarray, band: float) -> np.ndarray:
     z = object_points_W[:, 2]
     top = float(np.median(z[z >= np.percentile(z, 90)]))
     return object_points_W[np.abs(z - top) <= band]
-
-
-def _signed_area(vertices: np.ndarray) -> float:
-    x, y = vertices[:, 0], vertices[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
 def _polygon_centroid(vertices: np.ndarray) -> np.ndarray:
