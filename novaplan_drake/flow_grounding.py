@@ -421,9 +421,10 @@ class FlowGroundingConfig:
     # `insert_depth_m` into the opening. A hand flow ended 31 mm off a
     # 1.6 mm-a-side hole, tilted 13 degrees (insertion seed 0,
     # 2026-12-24). Paths that tilt the object more than
-    # `insert_max_tilt_deg` (a pour) are left alone, as are fits that
-    # leave more than `insert_max_intrusion` rim points deeper than
-    # `insert_intrusion_depth_m` in the footprint.
+    # `insert_max_tilt_deg` (a pour) are left alone (the hand flow's own
+    # tilt at a release reached 25.5 degrees: insertion seed 9), as are
+    # fits that leave more than `insert_max_intrusion` rim points deeper
+    # than `insert_intrusion_depth_m` in the footprint.
     insert_fit: bool = True
     insert_rim_tolerance_m: float = 0.006
     insert_rim_above_m: float = 0.03
@@ -433,7 +434,7 @@ class FlowGroundingConfig:
     insert_cell_m: float = 0.0015
     insert_entry_clearance_m: float = 0.015
     insert_depth_m: float = 0.015
-    insert_max_tilt_deg: float = 25.0
+    insert_max_tilt_deg: float = 35.0
     insert_max_intrusion: int = 5
     insert_intrusion_depth_m: float = 0.003
     # A tight opening: the rim within this of the fitted footprint on
