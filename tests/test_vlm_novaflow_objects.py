@@ -497,6 +497,24 @@ def _verify_peg(vlm, task, scenes, current, start="start"):
                                        scenes["inserted"].rgb)
 
 
+@pytest.mark.parametrize("turn_deg", [-3.0, -0.4, 0.0, 0.4, 3.0, 45.0])
+def test_a_footprints_yaw_is_that_of_its_length(turn_deg):
+    # The board: 24 cm along y, 12 cm along x, turned a little either way
+    # of the axes (where OpenCV's rectangle swaps its sides).
+    from novaplan_drake.backends.vlm.scene_graph import _footprint
+    grid = np.stack(np.meshgrid(np.linspace(-0.06, 0.06, 25),
+                                np.linspace(-0.12, 0.12, 49)),
+                    axis=-1).reshape(-1, 2)
+    yaw = np.radians(turn_deg)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    centre, (length, width), found = _footprint(grid @ R.T + [0.6, 0.0])
+    assert centre == pytest.approx([0.6, 0.0], abs=1e-3)
+    assert (length, width) == pytest.approx((0.24, 0.12), abs=2e-3)
+    # The length lies along the turned y axis (either way round).
+    along = np.array([np.cos(found), np.sin(found)])
+    assert abs(along @ (R @ [0.0, 1.0])) > np.cos(np.radians(0.5))
+
+
 class TestIntoTheBoard:
     def test_the_board_and_the_pegs_are_seen_under_their_names(
             self, peg_scenes):

@@ -667,9 +667,17 @@ def _object_points(mask, depth, camera, erode: bool = True):
 
 
 def _footprint(points_xy):
-    """(centre xy, (length, width), yaw) of the minimum-area rectangle."""
+    """(centre xy, (length, width), yaw) of the minimum-area rectangle, the
+    yaw that of its length. OpenCV's angle is that of the side it gives
+    first, which may be the shorter: the board's 24 cm side read as lying
+    along x once a peg stood in it (the angle passed 90 degrees and the
+    sides swapped), and a peg in its hole 78 mm off the centre, along the
+    board, was judged off the board (assembly seed 0)."""
     (cx, cy), (w, h), angle = cv2.minAreaRect(points_xy.astype(np.float32))
-    return np.array([cx, cy]), (max(w, h), min(w, h)), math.radians(angle)
+    if h > w:
+        angle += 90.0
+    return np.array([cx, cy]), (max(w, h), min(w, h)), math.radians(
+        math.remainder(angle, 180.0))
 
 
 def _touches_border(mask) -> bool:
