@@ -322,3 +322,20 @@ def test_the_smoothed_object_cloud_has_a_third_of_the_noise():
     assert np.std(points[:, 2]) < 0.003 / 2.0
     # Only the mask's pixels, at their own places.
     assert np.all(np.abs(points[:, 0] - 0.5) < 0.8 * 21 / 300.0)
+
+
+def test_a_hexagon_is_closed_across_its_flats():
+    # A regular hexagon 37 mm across the flats, flats normal to +-30, 90
+    # and 150 degrees... turned so one pair of flats faces along x.
+    flats = 0.0185
+    angles = np.radians(np.arange(6) * 60.0 + 30.0)
+    corners = np.stack([np.cos(angles), np.sin(angles)], axis=1) * (
+        flats / math.cos(math.radians(30.0)))
+    edge = np.concatenate([np.linspace(corners[k], corners[(k + 1) % 6], 40)
+                           for k in range(6)])
+    points = np.column_stack([edge + [0.5, 0.1], np.full(len(edge), 0.07)])
+    centre, axes = face_axes(points)
+    assert centre == pytest.approx([0.5, 0.1], abs=0.0005)
+    assert axes.shape == (1, 2)
+    # Across a pair of flats: along x (the flats at +-x here).
+    assert abs(axes[0] @ [1.0, 0.0]) == pytest.approx(1.0, abs=1e-3)

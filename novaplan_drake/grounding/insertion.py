@@ -251,15 +251,23 @@ def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
     return poses, np.array(times)
 
 
-def face_axes(top_points_W: np.ndarray):
-    """(centre (2,), axes (2, 2)): the centre and unit horizontal axes of
-    the smallest rectangle around the object's top seen from above (a
-    block's or a square peg's face normals; for a round peg any two)."""
+def face_axes(top_points_W: np.ndarray, elongation: float = 0.05):
+    """(centre (2,), axes (K, 2)): the centre of the smallest rectangle
+    around the object's top seen from above, and the unit horizontal axes
+    to close along: both of its axes (a block's or a square peg's face
+    normals; for a round peg any two), or where one side is longer by
+    more than `elongation`, only the axis across the narrow way. A
+    hexagon's rectangle is 37 mm across its flats and 43 mm across its
+    corners: pads closing across the corners turn it in the hand."""
     xy = np.ascontiguousarray(top_points_W[:, :2], dtype=np.float32)
-    (cx, cy), (_, _), angle = cv2.minAreaRect(xy)
+    (cx, cy), (w, h), angle = cv2.minAreaRect(xy)
     a = math.radians(angle)
-    return np.array([cx, cy], dtype=np.float64), np.array(
-        [[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+    # OpenCV's w is the extent along (cos a, sin a), h across it.
+    axes = np.array([[math.cos(a), math.sin(a)],
+                     [-math.sin(a), math.cos(a)]])
+    if max(w, h) > (1.0 + elongation) * min(w, h):
+        axes = axes[[0 if w < h else 1]]
+    return np.array([cx, cy], dtype=np.float64), axes
 
 
 def closes_across_faces(R_WE: np.ndarray, axes: np.ndarray,
