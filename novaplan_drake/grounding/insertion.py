@@ -25,6 +25,7 @@ out where the fit applies.
 import dataclasses as dc
 import math
 
+import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
@@ -250,48 +251,23 @@ def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
     return poses, np.array(times)
 
 
-def face_axes(top_points_W: np.ndarray, elongation: float = 0.05,
-              quantile: float = 99.5):
-    """(centre (2,), axes (K, 2)): the unit horizontal axes to close the
-    pads along, and the centre between the object's sides that way.
-
-    The first axis is the one across which the object's top, seen from
-    above, is narrowest (its width the spread of the points between the
-    `quantile` percentiles either way, each degree, refined between
-    them): a block's face normal, a hexagon's across its flats (37 mm
-    against 43 across its corners: pads on its corners turn it in the
-    hand; the smallest rectangle around a hexagon has almost the same
-    area at every turn, so its sides are no guide). The perpendicular
-    joins it where the object is as narrow that way too (within
-    `elongation`: a square, a round peg)."""
-    xy = top_points_W[:, :2]
-    degrees = np.arange(180)
-    angles = np.radians(degrees)
-    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    along = xy @ normals.T
-    width = (np.percentile(along, quantile, axis=0)
-             - np.percentile(along, 100.0 - quantile, axis=0))
-    k = int(np.argmin(width))
-    # A parabola through the least width and its neighbours (the widths
-    # repeat every half turn).
-    before, after = width[(k - 1) % 180], width[(k + 1) % 180]
-    curvature = before - 2.0 * width[k] + after
-    offset = 0.5 * (before - after) / curvature if curvature > 0 else 0.0
-    angle = math.radians(k + float(np.clip(offset, -0.5, 0.5)))
-    axis = np.array([math.cos(angle), math.sin(angle)])
-    across = np.array([-axis[1], axis[0]])
-
-    def spread(direction):
-        values = xy @ direction
-        return (np.percentile(values, 100.0 - quantile),
-                np.percentile(values, quantile))
-
-    (a_low, a_high), (b_low, b_high) = spread(axis), spread(across)
-    axes = axis[np.newaxis]
-    if b_high - b_low <= (1.0 + elongation) * (a_high - a_low):
-        axes = np.stack([axis, across])
-    centre = 0.5 * (a_low + a_high) * axis + 0.5 * (b_low + b_high) * across
-    return centre, axes
+def face_axes(top_points_W: np.ndarray, elongation: float = 0.05):
+    """(centre (2,), axes (K, 2)): the centre of the smallest rectangle
+    around the object's top seen from above, and the unit horizontal axes
+    to close along: both of its axes (a block's or a square peg's face
+    normals; for a round peg any two), or where one side is longer by
+    more than `elongation`, only the axis across the narrow way. A
+    hexagon's rectangle is 37 mm across its flats and 43 mm across its
+    corners: pads closing across the corners turn it in the hand."""
+    xy = np.ascontiguousarray(top_points_W[:, :2], dtype=np.float32)
+    (cx, cy), (w, h), angle = cv2.minAreaRect(xy)
+    a = math.radians(angle)
+    # OpenCV's w is the extent along (cos a, sin a), h across it.
+    axes = np.array([[math.cos(a), math.sin(a)],
+                     [-math.sin(a), math.cos(a)]])
+    if max(w, h) > (1.0 + elongation) * min(w, h):
+        axes = axes[[0 if w < h else 1]]
+    return np.array([cx, cy], dtype=np.float64), axes
 
 
 def closes_across_faces(R_WE: np.ndarray, axes: np.ndarray,
