@@ -2009,11 +2009,10 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     turn about its approach axis (the gripper is symmetric, and the turn
     may suit the wrist better), are checked with check_grasp_along_path;
     the first that passes is taken. With `face_axes_W` (an insertion's:
-    face_axes' centre and face normals of the object seen from above),
-    each candidate turned to approach straight down and close across two
-    faces about their centre (across_faces) is tried before them all, and
-    of the rest those that
-    close level across faces (closes_across_faces, within
+    face_axes' (centre, axes) of the object seen from above), each
+    candidate turned to approach straight down and close across two faces
+    about that centre (across_faces) is tried before them all, and of the
+    rest those that close level across faces (closes_across_faces, within
     `insert_grasp_alignment_deg`) come first.
     """
     X_WO0 = X_WO_path[0]
@@ -2880,9 +2879,9 @@ def _start_bottom(object_points_W, scene_points_W, config) -> float:
 def smoothed_object_cloud(observation: Observation,
                           object_mask_video: np.ndarray) -> np.ndarray:
     """The track object's points in the world from the REAL depth, each
-    pixel's depth the median of its 3 x 3 neighbours on the object (a
-    third of the noise, for outlining its top; the mask is not eroded,
-    and what it holds of the table beside lies far below the top)."""
+    pixel's depth the median of its 3 x 3 neighbours on the object (under
+    half the noise, for outlining its top; the mask is not eroded, and
+    what it holds of the table beside lies far below the top)."""
     intrinsics = observation.intrinsics
     mask = _resize_nearest(object_mask_video.astype(np.uint8),
                            intrinsics.width, intrinsics.height).astype(bool)

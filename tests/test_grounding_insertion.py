@@ -5,7 +5,9 @@ A 50.8 mm block stands on a table; a lid 90 mm up has a 54 mm square hole
 (1.6 mm a side, the purple box's), turned 17 degrees. The video's carry
 ends 30 mm off the hole, turned 25 degrees from its sides and tilted 12
 degrees, its bottom 40 mm below the lid's top. Known answers, no
-renderer; the clouds carry a little noise.
+renderer; the clouds carry a little noise. And the grasp for it: closing
+across two faces (a block's, a hexagon's flats) about the fitted centre;
+and the smoothed cloud the footprint is outlined from.
 """
 
 import dataclasses
@@ -298,7 +300,7 @@ def test_the_grasp_for_a_refitted_insertion_closes_across_the_faces():
     assert abs(R[:2, 1] @ (p[:2] - START[:2])) < 0.0015
 
 
-def test_the_smoothed_object_cloud_has_a_third_of_the_noise():
+def test_the_smoothed_object_cloud_has_under_half_the_noise():
     from novaplan_drake.flow_grounding import smoothed_object_cloud
     from novaplan_drake.types import CameraIntrinsics, Observation
 
