@@ -128,6 +128,7 @@ from novaplan_drake.grounding.depth import (
     sample_depth_bilinear,
 )
 from novaplan_drake.grounding.end_effector import (
+    min_jerk,
     object_frame_from_points,
     world_body_poses,
 )
@@ -2135,8 +2136,7 @@ class _PathBuilder:
         quaternion_from = X_from.rotation().ToQuaternion()
         quaternion_to = X_to.rotation().ToQuaternion()
         for k in range(1, samples + 1):
-            s = k / samples
-            s = s ** 3 * (10 - 15 * s + 6 * s * s)
+            s = min_jerk(k / samples)
             p = (1 - s) * X_from.translation() + s * X_to.translation()
             R = RotationMatrix(quaternion_from.slerp(s, quaternion_to))
             self.add(start + duration * k / samples, RigidTransform(R, p))

@@ -92,6 +92,12 @@ def object_frame_from_points(p_WQ) -> RigidTransform:
     return RigidTransform(RotationMatrix(), np.mean(points, axis=0))
 
 
+def min_jerk(s):
+    """The minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 of a fraction s in
+    [0, 1] of a motion from rest to rest (a float or an array)."""
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
 def frame_times(frame_indices, fps: float) -> np.ndarray:
     """Seconds of imagined motion for video frame indices, from the first.
 

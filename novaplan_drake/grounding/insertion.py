@@ -29,6 +29,8 @@ import cv2
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
+from novaplan_drake.grounding.end_effector import min_jerk
+
 # The footprint's turns tried in the coarse search, radians either way:
 # a square's sides repeat every 90 degrees.
 _MAX_TURN = math.radians(45.0)
@@ -188,10 +190,6 @@ def fit_footprint(footprint: Footprint, rim_xy: np.ndarray, *,
     return shift, turn, cost, intrusion
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
-    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
-
-
 def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
                    final_centre_W: np.ndarray, final_yaw: float,
                    bottom_height: float, transfer_bottom: float, config):
@@ -236,7 +234,7 @@ def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
         n = max(int(math.ceil(duration / config.insert_sample_s)), 2)
         start = times[-1]
         for k in range(1, n + 1):
-            samples.append((leg, float(_min_jerk(np.array(k / n)))))
+            samples.append((leg, min_jerk(k / n)))
             times.append(start + duration * k / n)
     poses = []
     for leg, s in samples:
