@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from station_scenes import render, scenario_with
+from station_scenes import render, render_task, scenario_with
 
 from novaplan_drake.backends.embedded.twin_video import (
     PlantSnapshotSource,
@@ -441,6 +441,26 @@ def test_a_block_anywhere_in_its_bin_is_in_it():
     assert "in the red bin" in inside.reason
     outside = vlm.transition_verification(action, start, beside, target.rgb)
     assert not outside.success
+
+
+def test_a_block_behind_the_bin_of_its_colour_is_not_in_it():
+    """Sorting seed 3: the red block stands on the table behind the red
+    bin's corner, one red region with the bin in the image. It is a block
+    on the table where it stands, not "in the red bin" (the merged region
+    read a strip of the bin's wall as a block inside it, 13 cm off, and the
+    planner never moved the block)."""
+    from novaplan_drake.tasks import get_task
+    task = get_task("sorting")
+    observation = render_task(task, {}, seed=3)
+    vlm = EmbeddedVlm()
+    scene = vlm.perceive(observation)
+    block = scene.get("block_red")
+    truth = task.initial_poses(3)["block_red"].translation()
+    assert np.linalg.norm(block.xy - truth[:2]) < 0.01, block.summary()
+    assert (block.relation, block.support) == ("on", "table")
+    assert abs(math.degrees(scene.get("bin_red").yaw) + 5.5) < 3.0
+    structure = vlm.task_structure(task.instruction, observation)
+    assert structure.completed_subtasks == ()
 
 
 def test_the_tight_yellow_container_wants_the_block_seated():

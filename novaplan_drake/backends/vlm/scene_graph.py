@@ -55,10 +55,12 @@ Perception, per image:
    the fitted silhouette; `occluded_by` names the objects (or "hand") that
    cover the missing part; `truncated` marks masks cut by the image border.
 
-Colour masks of the same colour are one object per kind: a block of the
-same colour as a bin it touches from outside merges with it (a depth image
-still finds a same-colour block inside its bin, from the points above the
-floor between the walls).
+Colour masks of the same colour are one object per kind. A block of the
+same colour as a bin it touches in the image from outside merges with it
+without depth; with depth the region is split where its lifted points
+leave a gap on the table (`_split_apart`), and a same-colour block inside
+its bin is found from the points above the floor between the walls whose
+top face is a block's width (a strip of wall is not).
 """
 
 import dataclasses as dc
@@ -632,6 +634,14 @@ class PerceptionConfig:
     # of a closed container (CLOSED_CONTAINER_NOUNS) and whose top face
     # lies inside its footprint is in it, seen through the opening (m).
     container_below_top: float = 0.01
+    # With depth, a region of a colour that is a block's and a bin's falls
+    # apart where its lifted points leave a gap this wide on the table (m):
+    # a block behind or beside the bin of its colour touches it only in the
+    # image.
+    split_gap: float = 0.02
+    # A block's top face seen in depth is at least this wide (m): a bin
+    # wall's rim (5 mm) or a sliver of wall is not a block.
+    min_top_face_width: float = 0.025
 
 
 def _bin_size(config) -> np.ndarray:
@@ -746,6 +756,11 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
         if colour in claimed:
             continue
         regions = components(masks[colour], min_area)
+        if use_depth and colour in config.block_colours \
+                and colour in config.bin_colours:
+            regions = [part for region in regions
+                       for part in _split_apart(region, depth, camera,
+                                                config, min_area)]
         by_kind = {}
         for region in regions:
             kind, points = _classify(region, colour, camera, depth,
@@ -815,6 +830,72 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
     return SceneGraph(objects=dict(sorted(objects.items())), camera=camera,
                       image_size=(width, height), masks=object_masks,
                       hand_mask=hand, has_depth=use_depth)
+
+
+def _top_face_width(points, config) -> float:
+    """The narrower side of the smallest rectangle around the points within
+    1 cm of their top (their 90th height percentile), m: about a block's
+    side for a block seen from above, a few millimetres for a wall's rim."""
+    if len(points) < 6:
+        return 0.0
+    top = float(np.percentile(points[:, 2], 90))
+    face = points[points[:, 2] > top - 0.01, :2]
+    if len(face) < 3:
+        return 0.0
+    return float(_footprint(face)[1][1])
+
+
+def _split_apart(region, depth, camera, config, min_area) -> list:
+    """One colour region as the parts whose lifted points lie apart on the
+    table, largest first: a block behind or beside the bin of its colour
+    touches the bin in the image (one region) but not on the table.
+
+    The points are binned on a grid of half `split_gap` cells (cells with
+    a single point, strays, do not join parts) and the grid's 8-connected
+    components are the parts. A part other than the largest is split off
+    only if it looks like a block: a footprint under a bin's and a top face
+    at least `min_top_face_width` wide (`_top_face_width`), and at least
+    `min_area` pixels; the rest (and the pixels without depth) stay with
+    the largest part, so a bin whose walls an occluder cuts apart stays
+    one region."""
+    vs, us = np.nonzero(region)
+    z = depth[vs, us].astype(float)
+    good = np.isfinite(z) & (z > 0)
+    if good.sum() < 2 * min_area:
+        return [region]
+    vs, us = vs[good], us[good]
+    points = camera.lift(us.astype(float), vs.astype(float), z[good])
+    cell = config.split_gap / 2
+    ij = np.floor(points[:, :2] / cell).astype(int)
+    ij -= ij.min(axis=0)
+    counts = np.zeros(tuple(ij.max(axis=0) + 1), np.int32)
+    np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+    count, labels = cv2.connectedComponents((counts >= 2).astype(np.uint8),
+                                            connectivity=8)
+    if count <= 2:
+        return [region]
+    label = labels[ij[:, 0], ij[:, 1]]
+    sizes = np.bincount(label, minlength=count)
+    sizes[0] = 0  # stray cells
+    largest = int(np.argmax(sizes))
+    parts = []
+    rest = region.copy()
+    for index in np.argsort(-sizes):
+        if index in (0, largest) or sizes[index] < min_area:
+            continue
+        chosen = label == index
+        part_points = points[chosen]
+        length = _footprint(part_points[:, :2])[1][0]
+        if length >= config.bin_min_footprint or _top_face_width(
+                part_points, config) < config.min_top_face_width:
+            continue
+        part = np.zeros_like(region)
+        part[vs[chosen], us[chosen]] = True
+        rest &= ~part
+        parts.append(part)
+    if not parts:
+        return [region]
+    return sorted([rest] + parts, key=lambda m: -int(m.sum()))
 
 
 def _classify(region, colour, camera, depth, use_depth, config,
@@ -959,7 +1040,10 @@ def _block_inside_bin(candidate, bin_object, camera, depth, config):
     inner = bin_object.size[0] / 2 - BIN_WALL - 0.008
     inside = (np.abs(x) < inner) & (np.abs(y) < inner) & (
         points[:, 2] > BIN_FLOOR + 0.02)
-    if inside.sum() < 12:
+    if inside.sum() < 12 or _top_face_width(
+            points[inside], config) < config.min_top_face_width:
+        # A strip of the bin's own wall (a pose a few degrees off puts its
+        # inner face between the walls) is not a block.
         return None
     top = float(np.percentile(points[inside, 2], 90))
     top_face = inside & (points[:, 2] > top - 0.01)
