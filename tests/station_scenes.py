@@ -1,18 +1,23 @@
 """Rendered test scenes: the PickPlace station holding given models.
 
-Each object is (name, xyz[, yaw_deg]) placed by default_free_body_pose;
+Each object is (name, xyz[, yaw_deg or (roll, pitch, yaw) degrees]) placed
+by default_free_body_pose;
 the model is package://novaplan_models/scene/<name>.sdf (blocks have their
 origin at their centre, NovaFlow's objects at the centre of their bottom
 face).
 """
+
+import numpy as np
 
 from novaplan_drake.imagine import station_observation
 from novaplan_drake.scenario import load_scenario
 
 
 def _model(name, xyz, yaw_deg=0.0):
+    rpy = [0.0, 0.0, float(yaw_deg)] if np.isscalar(yaw_deg) else [
+        float(v) for v in yaw_deg]
     pose = (f"{{translation: {[float(v) for v in xyz]}, rotation: !Rpy "
-            f"{{deg: [0, 0, {yaw_deg}]}}}}")
+            f"{{deg: {rpy}}}}}")
     return (f"- add_model: {{name: {name}, file: package://novaplan_models/"
             f"scene/{name}.sdf, default_free_body_pose: {{{name}: {pose}}}}}"
             f"\n")

@@ -483,6 +483,27 @@ def test_the_tight_yellow_container_wants_the_block_seated():
     assert "not seated" in caught.reason, caught.reason
 
 
+def test_a_block_wedged_tilted_on_the_slot_is_not_seated():
+    """Sorting seed 0: the yellow block wedged on the slot's rim, tilted
+    29.5 degrees (its centre 9 mm high, its top corner 18 mm proud), is not
+    seated. A percentile of every point above the floor, the slot's plate
+    among them, read its top 4.5 mm proud, within the tolerance."""
+    slot = ("slot_yellow", (0.55, 0.10, 0.0))
+    wedged = ("block_yellow", (0.5468, 0.0994, 0.0396), (0.0, -29.5, -2.0))
+    start = render([slot, on_table("block_yellow", 0.40, -0.12)])
+    seated = render([slot, ("block_yellow", (0.55, 0.10, 0.005 + S / 2))])
+    tilted = render([slot, wedged])
+    action = Action("Put the yellow block into the yellow bin.",
+                    "block_yellow", object="block_yellow",
+                    target="bin_yellow", relation="in")
+    vlm = EmbeddedVlm()
+    verdict = vlm.transition_verification(action, start, tilted, seated.rgb)
+    assert not verdict.success
+    assert "not seated" in verdict.reason, verdict.reason
+    goal = "Put each block into the container of the matching color."
+    assert not vlm.task_complete(goal, tilted).complete
+
+
 def test_sorting_is_not_complete_with_the_yellow_block_proud():
     """Task completion applies the same rule as verification: the yellow
     block caught 12 mm proud of the tight slot's floor is not sorted."""

@@ -59,8 +59,8 @@ Colour masks of the same colour are one object per kind. A block of the
 same colour as a bin it touches in the image from outside merges with it
 without depth; with depth the region is split where its lifted points
 leave a gap on the table (`_split_apart`), and a same-colour block inside
-its bin is found from the points above the floor between the walls whose
-top face is a block's width (a strip of wall is not).
+its bin is found from the points well above the floor between the walls,
+if they span a block's width (a strip of wall does not).
 """
 
 import dataclasses as dc
@@ -639,9 +639,9 @@ class PerceptionConfig:
     # a block behind or beside the bin of its colour touches it only in the
     # image.
     split_gap: float = 0.02
-    # A block's top face seen in depth is at least this wide (m): a bin
-    # wall's rim (5 mm) or a sliver of wall is not a block.
-    min_top_face_width: float = 0.025
+    # A block's points in depth span at least this both ways (m): a strip
+    # of a bin's wall (its 5 mm rim, a sliver of its inner face) does not.
+    min_block_width: float = 0.025
 
 
 def _bin_size(config) -> np.ndarray:
@@ -832,17 +832,13 @@ def perceive(rgb: np.ndarray, camera: CameraModel | None, depth=None, *,
                       hand_mask=hand, has_depth=use_depth)
 
 
-def _top_face_width(points, config) -> float:
-    """The narrower side of the smallest rectangle around the points within
-    1 cm of their top (their 90th height percentile), m: about a block's
-    side for a block seen from above, a few millimetres for a wall's rim."""
-    if len(points) < 6:
+def _footprint_width(points) -> float:
+    """The narrower side of the smallest rectangle around the points' xy
+    (m): at least a block's side less what its tilt hides for a block, a
+    few millimetres for a strip of a bin's wall."""
+    if len(points) < 3:
         return 0.0
-    top = float(np.percentile(points[:, 2], 90))
-    face = points[points[:, 2] > top - 0.01, :2]
-    if len(face) < 3:
-        return 0.0
-    return float(_footprint(face)[1][1])
+    return float(_footprint(points[:, :2])[1][1])
 
 
 def _split_apart(region, depth, camera, config, min_area) -> list:
@@ -853,8 +849,8 @@ def _split_apart(region, depth, camera, config, min_area) -> list:
     The points are binned on a grid of half `split_gap` cells (cells with
     a single point, strays, do not join parts) and the grid's 8-connected
     components are the parts. A part other than the largest is split off
-    only if it looks like a block: a footprint under a bin's and a top face
-    at least `min_top_face_width` wide (`_top_face_width`), and at least
+    only if it looks like a block: a footprint under a bin's and at least
+    `min_block_width` wide (`_footprint_width`), and at least
     `min_area` pixels; the rest (and the pixels without depth) stay with
     the largest part, so a bin whose walls an occluder cuts apart stays
     one region."""
@@ -886,8 +882,8 @@ def _split_apart(region, depth, camera, config, min_area) -> list:
         chosen = label == index
         part_points = points[chosen]
         length = _footprint(part_points[:, :2])[1][0]
-        if length >= config.bin_min_footprint or _top_face_width(
-                part_points, config) < config.min_top_face_width:
+        if length >= config.bin_min_footprint or _footprint_width(
+                part_points) < config.min_block_width:
             continue
         part = np.zeros_like(region)
         part[vs[chosen], us[chosen]] = True
@@ -1038,15 +1034,21 @@ def _block_inside_bin(candidate, bin_object, camera, depth, config):
     x = c * local[:, 0] + s * local[:, 1]
     y = -s * local[:, 0] + c * local[:, 1]
     inner = bin_object.size[0] / 2 - BIN_WALL - 0.008
+    # 3 cm up: above the tight slot's plate (22 mm above its floor) too.
     inside = (np.abs(x) < inner) & (np.abs(y) < inner) & (
-        points[:, 2] > BIN_FLOOR + 0.02)
-    if inside.sum() < 12 or _top_face_width(
-            points[inside], config) < config.min_top_face_width:
+        points[:, 2] > BIN_FLOOR + 0.03)
+    if inside.sum() < 12 or _footprint_width(
+            points[inside]) < config.min_block_width:
         # A strip of the bin's own wall (a pose a few degrees off puts its
         # inner face between the walls) is not a block.
         return None
-    top = float(np.percentile(points[inside, 2], 90))
-    top_face = inside & (points[:, 2] > top - 0.01)
+    # The top from the block's highest points, not from a percentile of
+    # all above the floor: in the tight slot those include its plate (22
+    # mm up), and a block wedged on the rim tilted 29 degrees, its top 18
+    # mm proud, read 4.5 mm proud and seated (sorting seed 0).
+    high = float(np.percentile(points[inside, 2], 98))
+    top_face = inside & (points[:, 2] > high - 0.01)
+    top = float(np.median(points[top_face, 2]))
     xy = np.median(points[top_face, :2], axis=0)
     bottom = BIN_FLOOR if abs(top - config.block_size - BIN_FLOOR) \
         < config.support_snap else top - config.block_size
