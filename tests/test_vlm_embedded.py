@@ -502,6 +502,11 @@ def test_a_block_wedged_tilted_on_the_slot_is_not_seated():
     assert "not seated" in verdict.reason, verdict.reason
     goal = "Put each block into the container of the matching color."
     assert not vlm.task_complete(goal, tilted).complete
+    # A push does not seat it (it lifted the block off the slot): only a
+    # new grasp, lifting it out and down again.
+    choice = vlm.recovery_policy(goal, action, tilted, seated.rgb, verdict)
+    assert choice.mode == RecoveryMode.GRASP, choice
+    assert "caught on the rim" in choice.reason, choice
 
 
 def test_sorting_is_not_complete_with_the_yellow_block_proud():

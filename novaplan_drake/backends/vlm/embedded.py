@@ -200,11 +200,22 @@ def _stands_on_table(obj) -> bool:
             and obj.size[2] > float(np.max(obj.size[:2])))
 
 
-def _only_a_grasp_recovers(action, scene, obj) -> str | None:
+def _only_a_grasp_recovers(action, scene, obj, tight=None) -> str | None:
     """Why only a new grasp can recover the step (no poke), or None: a part
-    for a board or a closed container goes in only from above, and
-    NovaFlow's objects have no box model to aim a poke at."""
+    for a board or a closed container goes in only from above, a block
+    caught on the rim of a tight container (`tight`: (colours, tolerance
+    m), see task_state.seated) is not seated by a push, and NovaFlow's
+    objects have no box model to aim a poke at."""
     name = display_name(action.track_object)
+    if (obj.kind == "block" and obj.relation == "in"
+            and obj.support == action.target and not seated(obj, tight)):
+        # Sorting seed 0: a poke at the yellow block wedged tilted on the
+        # slot's rim lifted it off the slot instead.
+        return (f"the {name} is caught on the rim of the "
+                f"{display_name(action.target)}, "
+                f"{1000 * proud_of_floor(obj):.0f} mm proud of its floor: a "
+                f"tight fit takes it only straight down, so it is lifted "
+                f"out and grasped again")
     board = _insert_receptacle(action, scene)
     if board is not None:
         return (f"the {name} goes into the {display_name(board.name)} only "
@@ -1172,7 +1183,7 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
-        why = _only_a_grasp_recovers(action, now, obj)
+        why = _only_a_grasp_recovers(action, now, obj, self._tight)
         if why is not None:
             return {"mode": RecoveryMode.GRASP,
                     "action": self._fresh_grasp_text(action, previous),
