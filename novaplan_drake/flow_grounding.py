@@ -490,6 +490,13 @@ class FlowGroundingConfig:
     push_face_half_width_m: float = 0.011
     push_pre_contact_back_m: float = 0.05
     push_pre_contact_up_m: float = 0.06
+    # The push's fingertips run this far above the pushed object's lowest
+    # visible point (m), wherever on its face the imagined fingertip
+    # touched: pushed at its top edge a cube tips (a push at height h
+    # tips a cube of side b before it slides once h > b / (2 mu), mu 0.7
+    # here), and on stacking seed 0 a top-edge poke tipped the whole
+    # column. None follows the imagined fingertip's height.
+    push_tip_above_object_bottom_m: float | None = 0.006
 
     def __post_init__(self):
         self.validate()
@@ -525,6 +532,11 @@ class FlowGroundingConfig:
                 f"FlowGroundingConfig: num_query_points must be >= 1 and "
                 f"min_visible_points >= 3, got {self.num_query_points} and "
                 f"{self.min_visible_points}")
+        if self.push_tip_above_object_bottom_m is not None and not (
+                self.push_tip_above_object_bottom_m >= 0):
+            raise ValueError(
+                f"FlowGroundingConfig.push_tip_above_object_bottom_m must be "
+                f">= 0 or None, got {self.push_tip_above_object_bottom_m}")
         if self.reanchor_max_gap_frames < 0:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_max_gap_frames must be >= 0, "
@@ -2213,14 +2225,19 @@ def push_orientation(push_direction_W: np.ndarray) -> RotationMatrix:
 
 
 def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
-              support_height: float, config: FlowGroundingConfig):
+              support_height: float, config: FlowGroundingConfig,
+              object_bottom: float | None = None):
     """(times, X_WE, gripper, path frames, time scale) of a one-finger push.
 
     The closed gripper's pushing point F (module notes) follows the
     fingertip path p_W_tips (K x 3 at video frames tip_frames), set back by
     the closed fingers' half-width along the push and kept high enough
-    that the fingertips clear the support. Pre-contact: back along the
-    push and up; then down to the first contact; the push; retreat up.
+    that the fingertips clear the support. With `object_bottom` (the
+    pushed object's lowest visible point, world z) and
+    `push_tip_above_object_bottom_m` set, F is lowered so that the
+    fingertips run that far above it: low on the face, where a push slides
+    the object instead of tipping it. Pre-contact: back along the push and
+    up; then down to the first contact; the push; retreat up.
     """
     push = p_W_tips[-1] - p_W_tips[0]
     push[2] = 0.0
@@ -2229,13 +2246,20 @@ def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
     # F is on the TCP's z axis ahead of the TCP; z points down, so the TCP
     # sits push_point_ahead_of_tcp_m above F.
     p_EF = np.array([0.0, 0.0, config.push_point_ahead_of_tcp_m])
+    # F is this far above the fingertips' lowest point.
+    tips_below_F = (config.fingertip_ahead_of_tcp_m
+                    - config.push_point_ahead_of_tcp_m)
     lowest_F = (support_height + config.min_support_clearance_m
-                + config.fingertip_ahead_of_tcp_m
-                - config.push_point_ahead_of_tcp_m)
+                + tips_below_F)
+    low_F = math.inf
+    if object_bottom is not None and \
+            config.push_tip_above_object_bottom_m is not None:
+        low_F = (object_bottom + config.push_tip_above_object_bottom_m
+                 + tips_below_F)
     poses = []
     for p_tip in p_W_tips:
         p_F = p_tip - config.push_face_half_width_m * x_push
-        p_F[2] = max(p_F[2], lowest_F)
+        p_F[2] = max(min(p_F[2], low_F), lowest_F)
         poses.append(RigidTransform(R_WE, p_F - R_WE.matrix() @ p_EF))
     frame_times = np.asarray(tip_frames, dtype=np.float64) / fps
     scale = carry_time_scale(poses, frame_times, config)
@@ -2747,7 +2771,8 @@ def _ground(reference, backends, config, arm_model, result, quality):
         if not hand_valid:
             raise GroundingRejection(f"hand flow rejected: {hand_reason}",
                                      MotionSourceKind.HAND)
-        return _push_motion(reference, hand, config, arm_model, quality)
+        return _push_motion(reference, hand, masks[0], config, arm_model,
+                            quality)
     if decision is None:
         quality["switch"] = {
             "selected_flow": "hand" if hand_valid else "none",
@@ -2946,8 +2971,9 @@ def _set_down(object_points_W, scene_points_W, X_WO_path, config,
     return X_WO_path
 
 
-def _push_motion(reference, hand, config, arm_model, quality):
-    """The one-finger push of a non-prehensile step."""
+def _push_motion(reference, hand, object_mask, config, arm_model, quality):
+    """The one-finger push of a non-prehensile step (`object_mask`: the
+    pushed object's frame-0 mask, for how low on it to push)."""
     observation = reference.observation
     X_WC = observation.X_WC
     frames = hand.frame_indices
@@ -2962,8 +2988,14 @@ def _push_motion(reference, hand, config, arm_model, quality):
             scene)
         support = (float(np.percentile(below[:, 2], 50)) if below.shape[0]
                    >= 20 else float(p_W_tips[:, 2].min()) - 0.02)
+    object_points_W = observation_object_cloud(observation, object_mask)
+    # The lowest visible point: the top of what the object stands on where
+    # its foot shows (a stack's block below; the table), else higher.
+    object_bottom = (float(np.percentile(object_points_W[:, 2], 2))
+                     if object_points_W.shape[0] >= 20 else None)
     times, X_WE, gripper, path_frames, scale = push_path(
-        p_W_tips, frames, reference.video.fps, support, config)
+        p_W_tips, frames, reference.video.fps, support, config,
+        object_bottom=object_bottom)
     why = check_pose_sequence(X_WE, [0.0] * len(X_WE), None, None, support,
                               config, arm_model)
     if why:
@@ -2973,7 +3005,8 @@ def _push_motion(reference, hand, config, arm_model, quality):
         "selected_flow": "hand", "frame_indices": [int(k) for k in frames],
         "path_frame_indices": path_frames, "time_scale": scale,
         "fps": float(reference.video.fps), "support_height_m": support,
-        "push_point_ahead_of_tcp_m": config.push_point_ahead_of_tcp_m})
+        "push_point_ahead_of_tcp_m": config.push_point_ahead_of_tcp_m,
+        "pushed_object_bottom_m": object_bottom})
     return GroundedMotion(
         id=reference.id, source=MotionSourceKind.HAND, valid=True,
         times=times, X_WE=X_WE, gripper=gripper, X_OE=None, quality=quality)

@@ -794,6 +794,35 @@ def test_push_points_the_closed_gripper_along_the_push():
     assert X_WE[0].translation()[2] > X_WE[first].translation()[2]
 
 
+def test_push_runs_low_on_the_pushed_object():
+    """With the object's lowest visible point known, the fingertips run 6
+    mm above it, however high on the face the imagined fingertip touched
+    (a top-edge push tips a cube), and never below the support's
+    clearance; a fingertip already lower keeps its height."""
+    config = FlowGroundingConfig()
+    tips_below_F = config.fingertip_ahead_of_tcp_m - \
+        config.push_point_ahead_of_tcp_m
+    top_edge = np.array([[0.5 + 0.01 * k, 0.0, 0.150] for k in range(6)])
+    _, X_WE, _, frames, _ = push_path(top_edge, np.arange(6), 16.0, 0.0,
+                                      config, object_bottom=0.1016)
+    for k in range(6):
+        p_F = X_WE[frames.index(k)].multiply([0.0, 0.0, 0.012])
+        assert p_F[2] - tips_below_F == pytest.approx(0.1016 + 0.006)
+    low = top_edge - [0.0, 0.0, 0.045]  # 105 mm: under the 107.6 mm aim
+    _, X_WE, _, frames, _ = push_path(low, np.arange(6), 16.0, 0.0, config,
+                                      object_bottom=0.1016)
+    p_F = X_WE[frames.index(0)].multiply([0.0, 0.0, 0.012])
+    assert p_F[2] == pytest.approx(0.105)
+    # On the table: the support's clearance is the floor.
+    _, X_WE, _, frames, _ = push_path(top_edge, np.arange(6), 16.0, 0.0,
+                                      config, object_bottom=-0.01)
+    p_F = X_WE[frames.index(0)].multiply([0.0, 0.0, 0.012])
+    assert p_F[2] - tips_below_F == pytest.approx(
+        config.min_support_clearance_m)
+    with pytest.raises(ValueError, match="push_tip_above_object_bottom_m"):
+        FlowGroundingConfig(push_tip_above_object_bottom_m=-0.01)
+
+
 def test_hand_depth_scale_recovers_the_relative_scale():
     """Keypoints at half scale meet the hand's depth at a scale of 2."""
     rng = np.random.default_rng(3)

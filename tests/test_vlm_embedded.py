@@ -358,6 +358,25 @@ class TestRecovery:
         u, v = choice.contact_pixel
         assert mask[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3].any()
 
+    def test_the_top_of_a_tall_stack_is_grasped_not_poked(self):
+        """16 mm off on a stack of two: a push tips the column (stacking
+        seed 0), so the policy grasps the block again; on one block a
+        poke still serves (test above)."""
+        stack = [on_table("block_red", 0.50, 0.0),
+                 on_top("block_green", 0.50, 0.0, 1)]
+        place = Action("Put the blue block on the green block.",
+                       "block_blue", object="block_blue",
+                       target="block_green", relation="on")
+        start = render(stack + [on_table("block_blue", 0.40, -0.15)])
+        target = render(stack + [on_top("block_blue", 0.50, 0.0, 2)])
+        off = render(stack + [on_top("block_blue", 0.484, 0.0, 2)])
+        vlm = EmbeddedVlm()
+        verdict = vlm.transition_verification(place, start, off, target.rgb)
+        assert verdict.failure_mode == FailureMode.MISALIGNMENT, verdict
+        choice = vlm.recovery_policy(STACK, place, off, target.rgb, verdict)
+        assert choice.mode == RecoveryMode.GRASP, choice
+        assert "tops a stack of 2 blocks" in choice.reason, choice.reason
+
     def test_other_failures_get_other_recoveries(self, placements):
         """Dropped -> grasp recovery; no change -> retry."""
         vlm = EmbeddedVlm()

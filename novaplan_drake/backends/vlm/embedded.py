@@ -204,8 +204,9 @@ def _only_a_grasp_recovers(action, scene, obj, tight=None) -> str | None:
     """Why only a new grasp can recover the step (no poke), or None: a part
     for a board or a closed container goes in only from above, a block
     caught on the rim of a tight container (`tight`: (colours, tolerance
-    m), see task_state.seated) is not seated by a push, and NovaFlow's
-    objects have no box model to aim a poke at."""
+    m), see task_state.seated) is not seated by a push, NovaFlow's objects
+    have no box model to aim a poke at, and a push on a block with two or
+    more under it tips the stack."""
     name = display_name(action.track_object)
     if (obj.kind == "block" and obj.relation == "in"
             and obj.support == action.target and not seated(obj, tight)):
@@ -230,7 +231,27 @@ def _only_a_grasp_recovers(action, scene, obj, tight=None) -> str | None:
     if obj.kind == OBJECT_KIND:
         return (f"the {name} is not where the target image shows it; it has "
                 f"no box model to aim a poke at, so it is grasped again")
+    below = _blocks_below(scene, obj)
+    if below >= 2:
+        # A push low on the top block of a column of k + 1 cubes (side b)
+        # tips the column about its foot once (k + 1) b / 2 < mu h, h about
+        # k b: for two or more below, before the top block slides at mu 0.7
+        # (stacking seed 0: a poke tipped red, green and blue over).
+        return (f"the {name} tops a stack of {below} blocks: a push tips "
+                f"the column before the top block slides on it, so it is "
+                f"lifted and placed again")
     return None
+
+
+def _blocks_below(scene, obj) -> int:
+    """How many blocks the object rests on, one on the other."""
+    count, support, seen = 0, obj.support, {obj.name}
+    while support in scene and support not in seen and \
+            scene.get(support).kind == "block":
+        seen.add(support)
+        count += 1
+        support = scene.get(support).support
+    return count
 
 
 def _container_local_xy(container, xy):
