@@ -460,6 +460,12 @@ def test_a_block_anywhere_in_its_bin_is_in_it():
     assert "in the red bin" in inside.reason
     outside = vlm.transition_verification(action, start, beside, target.rgb)
     assert not outside.success
+    # Beside it, only a new grasp puts it in (a push along the table does
+    # not take it over the walls).
+    choice = vlm.recovery_policy("Put the red block into the red bin.",
+                                 action, beside, target.rgb, outside)
+    assert choice.mode == RecoveryMode.GRASP, choice
+    assert "over its walls" in choice.reason, choice.reason
 
 
 def test_a_block_behind_the_bin_of_its_colour_is_not_in_it():

@@ -202,12 +202,22 @@ def _stands_on_table(obj) -> bool:
 
 def _only_a_grasp_recovers(action, scene, obj, tight=None) -> str | None:
     """Why only a new grasp can recover the step (no poke), or None: a part
-    for a board or a closed container goes in only from above, a block
-    caught on the rim of a tight container (`tight`: (colours, tolerance
+    for a board or a closed container goes in only from above, so does a
+    block for a bin it is not in (over the walls), a block caught on the
+    rim of a tight container (`tight`: (colours, tolerance
     m), see task_state.seated) is not seated by a push, NovaFlow's objects
     have no box model to aim a poke at, and a push on a block with two or
     more under it tips the stack."""
     name = display_name(action.track_object)
+    container = scene.get(action.target) if action.target else None
+    if (action.relation in ("in", "inside") and container is not None
+            and container.kind == "bin" and obj.support != action.target):
+        # Sorting seed 2: the blue block beside its bin was poked 2 cm
+        # along the table, twice, and never went in.
+        return (f"the {name} goes into the {display_name(action.target)} "
+                f"over its walls: a push along the "
+                f"{display_name(obj.support)} cannot put it in, so it is "
+                f"grasped again")
     if (obj.kind == "block" and obj.relation == "in"
             and obj.support == action.target and not seated(obj, tight)):
         # Sorting seed 0: a poke at the yellow block wedged tilted on the
