@@ -2224,13 +2224,35 @@ def push_orientation(push_direction_W: np.ndarray) -> RotationMatrix:
     return RotationMatrix(np.column_stack([x, y, z]))
 
 
+def straightened_push(p_W_tips: np.ndarray) -> np.ndarray:
+    """The fingertip path as one straight push from its first point to
+    its last (heights kept): each point moved onto that segment, at its
+    progress along it, never going back. A poke is one straight push (what
+    the recovery's prompt asks for); the hand flow's fingertip wanders with
+    the hand pose's noise and scale: on stacking seed 9 it swept 75 mm out
+    and back for a 21 mm push and shoved the green block off the red."""
+    p_W_tips = np.asarray(p_W_tips, dtype=np.float64)
+    start, end = p_W_tips[0, :2], p_W_tips[-1, :2]
+    span = end - start
+    length_squared = float(span @ span)
+    if length_squared < 1e-12:
+        return p_W_tips.copy()
+    progress = (p_W_tips[:, :2] - start) @ span / length_squared
+    progress = np.clip(np.maximum.accumulate(progress), 0.0, 1.0)
+    result = p_W_tips.copy()
+    result[:, :2] = start + progress[:, None] * span
+    result[-1, :2] = end
+    return result
+
+
 def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
               support_height: float, config: FlowGroundingConfig,
               object_bottom: float | None = None):
     """(times, X_WE, gripper, path frames, time scale) of a one-finger push.
 
     The closed gripper's pushing point F (module notes) follows the
-    fingertip path p_W_tips (K x 3 at video frames tip_frames), set back by
+    fingertip path p_W_tips (K x 3 at video frames tip_frames) made one
+    straight push (`straightened_push`), set back by
     the closed fingers' half-width along the push and kept high enough
     that the fingertips clear the support. With `object_bottom` (the
     pushed object's lowest visible point, world z) and
@@ -2243,6 +2265,7 @@ def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
     push[2] = 0.0
     R_WE = push_orientation(push)
     x_push = R_WE.matrix()[:, 0]
+    p_W_tips = straightened_push(p_W_tips)
     # F is on the TCP's z axis ahead of the TCP; z points down, so the TCP
     # sits push_point_ahead_of_tcp_m above F.
     p_EF = np.array([0.0, 0.0, config.push_point_ahead_of_tcp_m])

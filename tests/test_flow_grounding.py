@@ -28,7 +28,7 @@ from novaplan_drake.flow_grounding import (
     grounded_motion_to_relative_ee_transforms, follow_hidden_carry,
     hand_depth_scale,
     motion_interval_from_tracks,
-    object_motions_to_relative_transforms, push_path,
+    object_motions_to_relative_transforms, push_path, straightened_push,
     relative_transforms_to_object_motions, run_grounding,
     smooth_depth_in_masks, smooth_poses)
 from novaplan_drake.grounding import GroundingError
@@ -821,6 +821,31 @@ def test_push_runs_low_on_the_pushed_object():
         config.min_support_clearance_m)
     with pytest.raises(ValueError, match="push_tip_above_object_bottom_m"):
         FlowGroundingConfig(push_tip_above_object_bottom_m=-0.01)
+
+
+def test_a_wandering_fingertip_becomes_one_straight_push():
+    """Stacking seed 9's fingertip: 2 mm on, a 75 mm sweep sideways and
+    back, 21 mm net. The push runs straight along the net push, never
+    back, and no point leaves the segment."""
+    tips = np.array([[0.5505, -0.1759, 0.08], [0.5524, -0.1737, 0.08],
+                     [0.5778, -0.1516, 0.08], [0.5899, -0.1113, 0.08],
+                     [0.5769, -0.1302, 0.08], [0.5561, -0.1587, 0.08],
+                     [0.5509, -0.1546, 0.08]])
+    straight = straightened_push(tips)
+    np.testing.assert_allclose(straight[[0, -1]], tips[[0, -1]])
+    span = tips[-1, :2] - tips[0, :2]
+    along = (straight[:, :2] - tips[0, :2]) @ span / (span @ span)
+    assert np.all(np.diff(along) >= -1e-12)
+    assert along.min() >= 0.0 and along.max() <= 1.0 + 1e-12
+    across = np.cross(np.append(span, 0.0) / np.linalg.norm(span),
+                      np.c_[straight[:, :2] - tips[0, :2],
+                            np.zeros(len(tips))])[:, 2]
+    np.testing.assert_allclose(across, 0.0, atol=1e-12)
+    travel = np.linalg.norm(np.diff(straight[:, :2], axis=0), axis=1).sum()
+    assert travel == pytest.approx(np.linalg.norm(span))
+    # A straight path is kept as it is.
+    line = np.array([[0.5 + 0.01 * k, 0.0, 0.03] for k in range(6)])
+    np.testing.assert_allclose(straightened_push(line), line)
 
 
 def test_hand_depth_scale_recovers_the_relative_scale():
