@@ -441,6 +441,13 @@ class FlowGroundingConfig:
     # A tight opening: the rim within this of the fitted footprint on
     # `insert_min_sectors` sides (the sorting's bins leave 50 mm).
     insert_max_gap_m: float = 0.006
+    # A loose opening (a bin) the video's carry passes through the rim of
+    # (the object's footprint over rim points between its bottom and top
+    # on the way in) keeps the video's place but comes over the rim: the
+    # fit's lift, transfer and straight descent to it (sorting seed 2: a
+    # diagonal descent clipped the blue bin's wall and the block fell
+    # outside). False leaves such carries as the video has them.
+    insert_over_open_rim: bool = True
     # The footprint's outline: the object's points within this of its top.
     insert_top_band_m: float = 0.003
     # For a refitted insertion, grasps closing level across two faces
@@ -2954,8 +2961,9 @@ def smoothed_object_cloud(observation: Observation,
 def _insertion_fit(observation, object_mask_video, object_points_W,
                    scene_points_W, X_WO_path, config, quality):
     """(path, times_s or None, (centre, face axes) or None) after
-    insertion_fit, with its summary in quality; the centre and axes only
-    where the path was refitted, for a grasp that keeps the object as it
+    insertion_fit, with its summary in quality; times_s where the path was
+    refitted or brought over a loose opening's rim, the centre and axes
+    only where it was refitted, for a grasp that keeps the object as it
     stands. The rim is
     the observation at full resolution near the path's end (the scene
     cloud's 5 mm voxels are coarser than the opening's clearance)."""
@@ -2972,7 +2980,8 @@ def _insertion_fit(observation, object_mask_video, object_points_W,
         top_points_W=top_W)
     quality["insertion_fit"] = json_compatible(summary)
     if not summary["applied"]:
-        return X_WO_path, None, None
+        # Over a loose opening's rim (times_s set) or as the video has it.
+        return X_WO_path, times_s, None
     # The grasp closes about the centre the fit placed, so that the pads
     # put the object there in the hand.
     _, axes = face_axes(top_W)

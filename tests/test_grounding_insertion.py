@@ -20,7 +20,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from novaplan_drake.flow_grounding import FlowGroundingConfig
 from novaplan_drake.grounding.insertion import (
     Footprint, across_faces, closes_across_faces, face_axes, fit_footprint,
-    footprint_of, insertion_fit, insertion_path, top_band)
+    footprint_of, insertion_fit, insertion_path, rim_crossings, top_band)
 
 HALF = 0.0254
 START = np.array([0.42, -0.17, 0.0])          # the block's bottom centre
@@ -95,7 +95,8 @@ def _fit(path, obstacles=None, config=None, points=None):
     path, times, summary = insertion_fit(_block_points() if points is None else points,
                          _lid() if obstacles is None else obstacles, path,
                          0.0, config or FlowGroundingConfig())
-    assert (times is None) == (not summary["applied"])
+    assert (times is None) == (not (summary["applied"]
+                                    or summary.get("over_rim", False)))
     if times is not None:
         assert len(times) == len(path) and np.all(np.diff(times) > 0)
     return path, summary
@@ -150,6 +151,70 @@ def test_a_wide_bin_is_not_a_tight_opening():
     assert not summary["applied"]
     assert path[-1].translation()[0] == pytest.approx(
         _carry(HOLE + [0.02, 0.0], LID_TOP - 0.04)[-1].translation()[0])
+
+
+BIN_INNER_HALF = 0.075
+BIN_TOP = 0.065
+
+
+def _bin_walls(step=0.002):
+    """An open bin's four walls (5 mm thick, 65 mm tall) around HOLE:
+    their tops and faces; its floor, 5 mm up, inside."""
+    axis = np.arange(-BIN_INNER_HALF - 0.005, BIN_INNER_HALF + 0.005 + 1e-9,
+                     step)
+    local = _grid(axis, axis, np.arange(0.0, BIN_TOP + 1e-9, step))
+    ring = np.max(np.abs(local[:, :2]), axis=1) > BIN_INNER_HALF
+    floor = _grid(axis, axis, [0.005])
+    floor = floor[np.max(np.abs(floor[:, :2]), axis=1) <= BIN_INNER_HALF]
+    points = np.vstack([local[ring], floor])
+    points[:, :2] += HOLE
+    return points
+
+
+def _diagonal_into_bin(entry_distance):
+    """Up to 90 mm, across at that height, then one straight diagonal
+    line down to the bin's floor at its centre from `entry_distance` (m)
+    off it along -x."""
+    start = START + [0.0, 0.0, HALF]
+    up = start + [0.0, 0.0, 0.09]
+    above = np.array([HOLE[0] - entry_distance, HOLE[1], 0.09 + HALF])
+    end = np.array([HOLE[0], HOLE[1], 0.005 + HALF])
+    points = [start]
+    for a, b in ((start, up), (up, above), (above, end)):
+        points += [a + k / 10 * (b - a) for k in range(1, 11)]
+    return [RigidTransform(p) for p in points]
+
+
+def test_a_carry_through_a_bins_wall_comes_over_the_rim():
+    """Sorting seed 2: the video's descent into the blue bin cut its
+    wall. The place is kept (a bin takes the block anywhere on its floor),
+    reached over the rim and straight down, through no wall."""
+    original = _diagonal_into_bin(0.12)
+    walls = _bin_walls()
+    path, summary = _fit(original, walls)
+    assert not summary["applied"] and summary["over_rim"], summary
+    assert summary["rim_crossings"] > 0
+    np.testing.assert_allclose(path[-1].translation(),
+                               original[-1].translation(), atol=1e-9)
+    footprint = footprint_of(top_band(_block_points(), 0.003))
+    centre0 = _block_points().mean(axis=0)
+    centre = np.array([*footprint.centroid(), centre0[2]])
+    local = footprint.moved(0.0, -footprint.centroid())
+    near = walls[walls[:, 2] > 0.005 + 0.006]
+    assert rim_crossings(original, centre, 0.0, 2 * HALF, local, near) > 0
+    assert rim_crossings(path, centre, 0.0, 2 * HALF, local, near) == 0
+    bottoms = np.array([X.translation()[2] - HALF for X in path])
+    assert bottoms.max() >= BIN_TOP + 0.015 - 1e-9
+
+
+def test_a_carry_over_a_bins_rim_is_left_alone():
+    """Into the bin from above the rim (no wall crossed): the video's
+    carry as it is."""
+    original = _diagonal_into_bin(0.0)
+    path, summary = _fit(original, _bin_walls())
+    assert not summary["applied"] and not summary.get("over_rim"), summary
+    assert summary["rim_crossings"] == 0
+    assert path is original
 
 
 def test_a_carry_ending_above_everything_is_left_alone():

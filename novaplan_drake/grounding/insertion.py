@@ -307,6 +307,36 @@ def _sectors(points_xy: np.ndarray, centre_xy: np.ndarray) -> int:
                          .astype(int) % 8))
 
 
+def rim_crossings(X_WO_path, object_centre_W: np.ndarray,
+                  bottom_height: float, top_height: float,
+                  footprint: Footprint, rim_W: np.ndarray,
+                  samples_per_step: int = 4) -> int:
+    """How many of the carry's poses (and of `samples_per_step` points on
+    each step between them) put the object through the rim: rim points
+    inside its footprint (`footprint`: about the object's centre, as it
+    ends) between its bottom and top there. `object_centre_W` is the
+    centre at the start, whose bottom and top are at `bottom_height` and
+    `top_height`."""
+    if rim_W.shape[0] == 0 or len(X_WO_path) < 2:
+        return 0
+    X_OW0 = X_WO_path[0].inverse()
+    centres = np.array([X.multiply(X_OW0.multiply(object_centre_W))
+                        for X in X_WO_path])
+    fractions = np.arange(samples_per_step) / samples_per_step
+    points = [(1.0 - f) * a + f * b for a, b in zip(centres[:-1],
+                                                   centres[1:])
+              for f in fractions] + [centres[-1]]
+    count = 0
+    for point in points[1:]:
+        rise = float(point[2] - object_centre_W[2])
+        between = rim_W[(rim_W[:, 2] > bottom_height + rise)
+                        & (rim_W[:, 2] < top_height + rise)]
+        if between.shape[0] and bool(np.any(
+                footprint.outside(between[:, :2] - point[:2]) < 0.0)):
+            count += 1
+    return count
+
+
 def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                   X_WO_path, bottom_height: float, config,
                   top_points_W: np.ndarray | None = None):
@@ -331,7 +361,10 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     rim points are left more than `insert_intrusion_depth_m` inside the
     fitted footprint (the depth noise puts a few a little way in) and the
     rim hugs it: points within `insert_max_gap_m` outside it in at least
-    `insert_min_sectors` sectors (a tight opening, not a bin).
+    `insert_min_sectors` sectors (a tight opening, not a bin). A loose
+    opening whose rim the carry passes through (`rim_crossings`) keeps the
+    video's place and yaw but is reached over the rim by insertion_path
+    (summary["over_rim"], with times_s; `insert_over_open_rim`).
     """
     summary = {"applied": False}
     if not config.insert_fit or len(X_WO_path) < 2:
@@ -413,7 +446,24 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                               f"{config.insert_max_gap_m * 1000:.0f} mm of "
                               f"the fitted footprint in {hug_sectors} of 8 "
                               f"directions")
-        return X_WO_path, None, summary
+        # All the rim's points (`rim` keeps one height per cell).
+        crossings = rim_crossings(X_WO_path, centre, bottom_height,
+                                  top - rise, turned, near)
+        summary["rim_crossings"] = crossings
+        if not (config.insert_over_open_rim and crossings):
+            return X_WO_path, None, summary
+        # A loose opening the carry cuts the rim of: the video's place,
+        # reached over the rim (its highest points) and straight down.
+        rim_top = float(np.percentile(near[:, 2], 95))
+        highest = max(float(X.multiply(X_WO0.inverse().multiply(centre))[2])
+                      for X in X_WO_path) - centre[2] + bottom_height
+        transfer_bottom = max(rim_top + config.insert_entry_clearance_m,
+                              highest)
+        path, times = insertion_path(X_WO0, centre, final_centre, video_yaw,
+                                     bottom_height, transfer_bottom, config)
+        summary.update(over_rim=True, rim_top_m=rim_top,
+                       transfer_bottom_m=transfer_bottom)
+        return path, times, summary
     # The rim's top where the footprint meets it.
     distance = np.linalg.norm(rim[:, :2] - (centre_xy + shift), axis=1)
     ring = rim[distance < radius + 2 * config.insert_margin_m]
