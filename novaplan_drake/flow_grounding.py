@@ -2259,9 +2259,9 @@ def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
 
     The closed gripper's pushing point F (module notes) follows the
     fingertip path p_W_tips (K x 3 at video frames tip_frames) made one
-    straight push (`straightened_push`), set back by
-    the closed fingers' half-width along the push and kept high enough
-    that the fingertips clear the support. With `object_bottom` (the
+    straight push (`straightened_push`), set back by the closed fingers'
+    half-width along the push and kept high enough that the fingertips
+    clear the support. With `object_bottom` (the
     pushed object's lowest visible point, world z) and
     `push_tip_above_object_bottom_m` set, F is lowered so that the
     fingertips run that far above it: low on the face, where a push slides
