@@ -504,6 +504,13 @@ class FlowGroundingConfig:
     # here), and on stacking seed 0 a top-edge poke tipped the whole
     # column. None follows the imagined fingertip's height.
     push_tip_above_object_bottom_m: float | None = 0.006
+    # The push laid onto the object the observation shows (push_onto_object):
+    # it starts this short of the object's near side and runs the object
+    # flow's shift of the object (at least this much, else the fingertip's
+    # own travel) plus the gap. False follows the hand flow's fingertip.
+    push_onto_object: bool = True
+    push_contact_gap_m: float = 0.005
+    push_min_object_shift_m: float = 0.003
 
     def __post_init__(self):
         self.validate()
@@ -539,6 +546,10 @@ class FlowGroundingConfig:
                 f"FlowGroundingConfig: num_query_points must be >= 1 and "
                 f"min_visible_points >= 3, got {self.num_query_points} and "
                 f"{self.min_visible_points}")
+        for name in ("push_contact_gap_m", "push_min_object_shift_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"FlowGroundingConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
         if self.push_tip_above_object_bottom_m is not None and not (
                 self.push_tip_above_object_bottom_m >= 0):
             raise ValueError(
@@ -2252,6 +2263,68 @@ def straightened_push(p_W_tips: np.ndarray) -> np.ndarray:
     return result
 
 
+def _object_shift_W(estimate, X_WC: RigidTransform,
+                    object_points_W: np.ndarray):
+    """How far the object flow moved the object's centroid in the video
+    by its last valid frame (world, m), or None without a valid one."""
+    if estimate is None or not np.any(estimate.valid[1:]):
+        return None
+    last = int(np.flatnonzero(estimate.valid)[-1])
+    centroid = np.mean(object_points_W, axis=0)
+    X_WO = world_body_poses(estimate.motions[[0, last]], X_WC,
+                            RigidTransform(centroid))[-1]
+    return X_WO.translation() - centroid
+
+
+def push_onto_object(p_W_tips: np.ndarray, object_points_W: np.ndarray,
+                     object_shift_W: np.ndarray | None,
+                     config: FlowGroundingConfig):
+    """(fingertip path K x 3, summary): the hand flow's push laid onto the
+    object the observation shows. Along the push (the object flow's shift
+    of the object in the video, or the straightened fingertip path's): from
+    `push_contact_gap_m` short of the object's near side (its top face's
+    points' 1st percentile along the push) for the object's shift plus
+    that gap (the fingertip's own travel where the shift is under
+    `push_min_object_shift_m` or unknown); across it, through the top
+    face's median; each point at its progress along the straightened
+    path, its
+    height kept. The hand flow's fingertip is off by centimetres where the
+    hand's scale is (stacking seed 9: its contact 34 mm inside the green
+    block, which the approach shoved off the red one); the object's own
+    points and motion are not."""
+    straight = straightened_push(p_W_tips)
+    span = straight[-1, :2] - straight[0, :2]
+    hand_travel = float(np.linalg.norm(span))
+    shift = (None if object_shift_W is None
+             else np.asarray(object_shift_W, dtype=np.float64)[:2])
+    from_object = shift is not None and float(np.linalg.norm(shift)) >= \
+        config.push_min_object_shift_m
+    if from_object:
+        direction = shift / np.linalg.norm(shift)
+        travel = float(np.linalg.norm(shift)) + config.push_contact_gap_m
+    elif hand_travel > 1e-6:
+        direction, travel = span / hand_travel, hand_travel
+    else:
+        return straight, {"source": "fingertip", "reason": "no push"}
+    across = np.array([-direction[1], direction[0]])
+    # Its top face: the sides the camera sees would pull the middle toward
+    # the camera, and a push off the middle turns the object.
+    z = object_points_W[:, 2]
+    xy = object_points_W[z > float(np.percentile(z, 98)) - 0.01, :2]
+    near_side = float(np.percentile(xy @ direction, 1))
+    start = ((near_side - config.push_contact_gap_m) * direction
+             + float(np.median(xy @ across)) * across)
+    progress = (np.ones(len(straight)) if hand_travel <= 1e-6 else
+                (straight[:, :2] - straight[0, :2]) @ span / hand_travel ** 2)
+    progress[0], progress[-1] = 0.0, 1.0
+    result = straight.copy()
+    result[:, :2] = start + (progress * travel)[:, None] * direction
+    return result, {
+        "source": "object_flow" if from_object else "fingertip",
+        "travel_m": travel, "fingertip_travel_m": hand_travel,
+        "start_moved_m": float(np.linalg.norm(start - straight[0, :2]))}
+
+
 def push_path(p_W_tips: np.ndarray, tip_frames, fps: float,
               support_height: float, config: FlowGroundingConfig,
               object_bottom: float | None = None):
@@ -2769,6 +2842,9 @@ def _ground(reference, backends, config, arm_model, result, quality):
             estimate = dc.replace(estimate, motions=motions_C,
                                   valid=reanchored.valid)
             clock = _timed(seconds, "reanchor", clock)
+    # A push is the hand flow's, but how far the object went in the video
+    # is the object flow's (push_onto_object).
+    push_estimate = estimate
     if non_prehensile:
         object_reason = "non-prehensile step: hand flow forced"
         estimate = None
@@ -2801,8 +2877,8 @@ def _ground(reference, backends, config, arm_model, result, quality):
         if not hand_valid:
             raise GroundingRejection(f"hand flow rejected: {hand_reason}",
                                      MotionSourceKind.HAND)
-        return _push_motion(reference, hand, masks[0], config, arm_model,
-                            quality)
+        return _push_motion(reference, hand, masks[0], push_estimate,
+                            config, arm_model, quality)
     if decision is None:
         quality["switch"] = {
             "selected_flow": "hand" if hand_valid else "none",
@@ -3003,9 +3079,11 @@ def _set_down(object_points_W, scene_points_W, X_WO_path, config,
     return X_WO_path
 
 
-def _push_motion(reference, hand, object_mask, config, arm_model, quality):
+def _push_motion(reference, hand, object_mask, estimate, config,
+                 arm_model, quality):
     """The one-finger push of a non-prehensile step (`object_mask`: the
-    pushed object's frame-0 mask, for how low on it to push)."""
+    pushed object's frame-0 mask, for where and how low on it to push;
+    `estimate`: its object flow in the video, or None)."""
     observation = reference.observation
     X_WC = observation.X_WC
     frames = hand.frame_indices
@@ -3021,10 +3099,15 @@ def _push_motion(reference, hand, object_mask, config, arm_model, quality):
         support = (float(np.percentile(below[:, 2], 50)) if below.shape[0]
                    >= 20 else float(p_W_tips[:, 2].min()) - 0.02)
     object_points_W = observation_object_cloud(observation, object_mask)
-    # The lowest visible point: the top of what the object stands on where
-    # its foot shows (a stack's block below; the table), else higher.
-    object_bottom = (float(np.percentile(object_points_W[:, 2], 2))
-                     if object_points_W.shape[0] >= 20 else None)
+    object_bottom = None
+    if object_points_W.shape[0] >= 20:
+        # The lowest visible point: the top of what the object stands on
+        # where its foot shows (a stack's block below; the table).
+        object_bottom = float(np.percentile(object_points_W[:, 2], 2))
+        if config.push_onto_object:
+            p_W_tips, quality["push_contact"] = push_onto_object(
+                p_W_tips, object_points_W,
+                _object_shift_W(estimate, X_WC, object_points_W), config)
     times, X_WE, gripper, path_frames, scale = push_path(
         p_W_tips, frames, reference.video.fps, support, config,
         object_bottom=object_bottom)

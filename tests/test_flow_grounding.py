@@ -28,7 +28,8 @@ from novaplan_drake.flow_grounding import (
     grounded_motion_to_relative_ee_transforms, follow_hidden_carry,
     hand_depth_scale,
     motion_interval_from_tracks,
-    object_motions_to_relative_transforms, push_path, straightened_push,
+    object_motions_to_relative_transforms, push_onto_object, push_path,
+    straightened_push,
     relative_transforms_to_object_motions, run_grounding,
     smooth_depth_in_masks, smooth_poses)
 from novaplan_drake.grounding import GroundingError
@@ -846,6 +847,46 @@ def test_a_wandering_fingertip_becomes_one_straight_push():
     # A straight path is kept as it is.
     line = np.array([[0.5 + 0.01 * k, 0.0, 0.03] for k in range(6)])
     np.testing.assert_allclose(straightened_push(line), line)
+
+
+def _cube_points(centre_xy, bottom=0.0508, side=0.0508, step=0.004):
+    """A cube's top face and sides as points (world axes)."""
+    h = side / 2
+    axis = np.linspace(-h, h, int(round(side / step)) + 1)
+    top = np.array([[x, y, bottom + side] for x in axis for y in axis])
+    sides = np.array([[x, s * h, z] for x in axis for s in (-1, 1)
+                      for z in bottom + h + axis])
+    points = np.vstack([top, sides, sides[:, [1, 0, 2]]])
+    points[:, :2] += centre_xy
+    return points
+
+
+def test_a_push_is_laid_onto_the_object_it_pushes():
+    """Stacking seed 9: the hand flow's contact 34 mm inside the green
+    block and 21 mm of fingertip travel; the object flow moved the block
+    12 mm along +y. The push starts 5 mm short of the block's near side,
+    through its middle, and runs the block's 12 mm plus the gap."""
+    config = FlowGroundingConfig()
+    block = _cube_points(np.array([0.55, -0.18]))
+    tips = np.array([[0.545, -0.181 + 0.004 * k, 0.07] for k in range(6)])
+    path, summary = push_onto_object(tips, block, np.array([0.0, 0.012,
+                                                            0.0]), config)
+    assert summary["source"] == "object_flow"
+    near_side = -0.18 - 0.0254
+    assert path[0, 1] == pytest.approx(near_side - 0.005, abs=0.001)
+    assert path[-1, 1] - path[0, 1] == pytest.approx(0.012 + 0.005)
+    np.testing.assert_allclose(path[:, 0], 0.55, atol=0.001)
+    np.testing.assert_allclose(path[:, 2], tips[:, 2])
+    assert np.all(np.diff(path[:, 1]) >= 0)
+    # Without the object's shift, the fingertip's own 20 mm, from the side.
+    path, summary = push_onto_object(tips, block, None, config)
+    assert summary["source"] == "fingertip"
+    assert path[0, 1] == pytest.approx(near_side - 0.005, abs=0.001)
+    assert path[-1, 1] - path[0, 1] == pytest.approx(0.020)
+    # Too small a shift reads as noise: the fingertip's travel again.
+    _, summary = push_onto_object(tips, block, np.array([0.001, 0.0, 0.0]),
+                                  config)
+    assert summary["source"] == "fingertip"
 
 
 def test_hand_depth_scale_recovers_the_relative_scale():

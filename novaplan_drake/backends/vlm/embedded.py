@@ -787,7 +787,7 @@ class EmbeddedVlm:
         else:
             aim_xy, aim_bottom = aim.xy, aim.bottom_z
             aim_note = "the target image"
-        centred = _centred_on_block(action, s1)
+        centred = _centred_on_block(action, s1, before=s0)
         if centred is not None:
             # A block put on a block is judged against the sub-goal, centred
             # on it: an imagined target that is itself off (a video's
@@ -1443,13 +1443,32 @@ def _chinese_prompt(scene: SceneGraph, action: Action) -> str:
             f"画面。只有{name}在被手接触时移动，相机保持不动。")
 
 
-def _centred_on_block(action: Action, scene) -> tuple | None:
+def _centred_on_block(action: Action, scene, before=None) -> tuple | None:
     """(xy, bottom) of the sub-goal "on a block", centred on that block as
-    `scene` shows it; None for other sub-goals (bins, sides, pushes)."""
+    `scene` shows it; None for other sub-goals (bins, sides, pushes).
+
+    With `before` (the scene before the step), the block below is centred
+    where that scene saw it better (more of it visible), if it is still
+    there (within `_SAME_PLACE_M`): the block put on it hides its top, and
+    the silhouette fit of the rest wanders with where the upper block
+    stands (stacking, the poke recovery: a green block 4 mm off the red
+    read 12 mm off, the red's fit pulled by the green's overhang)."""
     if (action.relation or "on") != "on" or not action.target:
         return None
     target = scene.get(action.target)
     if target is None or target.kind != "block" or not np.all(
             np.isfinite(target.position_W)):
         return None
-    return expected_goal(action, scene)
+    goal = expected_goal(action, scene)
+    earlier = before.get(action.target) if before is not None else None
+    if (goal is not None and earlier is not None
+            and np.all(np.isfinite(earlier.position_W))
+            and earlier.visible_fraction > target.visible_fraction
+            and float(np.linalg.norm(earlier.xy - target.xy)) < _SAME_PLACE_M
+            and abs(earlier.bottom_z - target.bottom_z) < 0.01):
+        return earlier.xy.copy(), goal[1]
+    return goal
+
+
+# A block seen twice within this (m) stands where it stood.
+_SAME_PLACE_M = 0.02
