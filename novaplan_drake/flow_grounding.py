@@ -2287,11 +2287,10 @@ def push_onto_object(p_W_tips: np.ndarray, object_points_W: np.ndarray,
     that gap (the fingertip's own travel where the shift is under
     `push_min_object_shift_m` or unknown); across it, through the top
     face's median; each point at its progress along the straightened
-    path, its
-    height kept. The hand flow's fingertip is off by centimetres where the
-    hand's scale is (stacking seed 9: its contact 34 mm inside the green
-    block, which the approach shoved off the red one); the object's own
-    points and motion are not."""
+    path, its height kept. The hand flow's fingertip is off by centimetres
+    where the hand's scale is (stacking seed 9: its contact 34 mm inside
+    the green block, which the approach shoved off the red one); the
+    object's own points and motion are not."""
     straight = straightened_push(p_W_tips)
     span = straight[-1, :2] - straight[0, :2]
     hand_travel = float(np.linalg.norm(span))

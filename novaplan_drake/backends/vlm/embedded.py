@@ -1443,6 +1443,10 @@ def _chinese_prompt(scene: SceneGraph, action: Action) -> str:
             f"画面。只有{name}在被手接触时移动，相机保持不动。")
 
 
+# A block seen twice within this (m) stands where it stood.
+_SAME_PLACE_M = 0.02
+
+
 def _centred_on_block(action: Action, scene, before=None) -> tuple | None:
     """(xy, bottom) of the sub-goal "on a block", centred on that block as
     `scene` shows it; None for other sub-goals (bins, sides, pushes).
@@ -1469,6 +1473,3 @@ def _centred_on_block(action: Action, scene, before=None) -> tuple | None:
         return earlier.xy.copy(), goal[1]
     return goal
 
-
-# A block seen twice within this (m) stands where it stood.
-_SAME_PLACE_M = 0.02
