@@ -337,6 +337,16 @@ def rim_crossings(X_WO_path, object_centre_W: np.ndarray,
     return count
 
 
+def _transfer_bottom(X_WO_path, object_centre_W, bottom_height: float,
+                     rim_top: float, config) -> float:
+    """The bottom height to carry the object at: `insert_entry_clearance_m`
+    over the rim, and no lower than the video carried it."""
+    X_OW0 = X_WO_path[0].inverse()
+    highest = max(float(X.multiply(X_OW0.multiply(object_centre_W))[2])
+                  for X in X_WO_path) - object_centre_W[2] + bottom_height
+    return max(rim_top + config.insert_entry_clearance_m, highest)
+
+
 def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                   X_WO_path, bottom_height: float, config,
                   top_points_W: np.ndarray | None = None):
@@ -455,10 +465,8 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
         # A loose opening the carry cuts the rim of: the video's place,
         # reached over the rim (its highest points) and straight down.
         rim_top = float(np.percentile(near[:, 2], 95))
-        highest = max(float(X.multiply(X_WO0.inverse().multiply(centre))[2])
-                      for X in X_WO_path) - centre[2] + bottom_height
-        transfer_bottom = max(rim_top + config.insert_entry_clearance_m,
-                              highest)
+        transfer_bottom = _transfer_bottom(X_WO_path, centre, bottom_height,
+                                           rim_top, config)
         path, times = insertion_path(X_WO0, centre, final_centre, video_yaw,
                                      bottom_height, transfer_bottom, config)
         summary.update(over_rim=True, rim_top_m=rim_top,
@@ -472,10 +480,8 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     final_bottom = max(bottom, rim_top - config.insert_depth_m)
     goal = np.array([centre_xy[0] + shift[0], centre_xy[1] + shift[1],
                      centre[2] + final_bottom - bottom_height])
-    # Over the rim, and no lower than the video carried it.
-    highest = max(float(X.multiply(X_WO0.inverse().multiply(centre))[2])
-                  for X in X_WO_path) - centre[2] + bottom_height
-    transfer_bottom = max(rim_top + config.insert_entry_clearance_m, highest)
+    transfer_bottom = _transfer_bottom(X_WO_path, centre, bottom_height,
+                                       rim_top, config)
     path, times = insertion_path(X_WO0, centre, goal, video_yaw + turn,
                                  bottom_height, transfer_bottom, config)
     summary.update(applied=True, rim_top_m=rim_top,
