@@ -468,6 +468,34 @@ def test_a_block_anywhere_in_its_bin_is_in_it():
     assert "over its walls" in choice.reason, choice.reason
 
 
+def test_the_bin_a_block_lands_in_may_slide_another_may_not():
+    """Sorting seeds 5 and 7: the blue block landed in the blue bin and the
+    bin slid 2.5 cm; the step was failed for "the blue bin moved". The bin
+    the block is in may move with it; another bin moved is still a
+    disturbance."""
+    floor = 0.005 + S / 2
+    bin_blue = ("bin_blue", (0.55, -0.12, 0.0))
+    start = render([("bin_red", (0.55, 0.10, 0.0)), bin_blue,
+                    on_table("block_red", 0.40, -0.02)])
+    target = render([("bin_red", (0.55, 0.10, 0.0)), bin_blue,
+                     ("block_red", (0.55, 0.10, floor))])
+    bin_slid = render([("bin_red", (0.575, 0.10, 0.0)), bin_blue,
+                       ("block_red", (0.575, 0.10, floor))])
+    other_slid = render([("bin_red", (0.55, 0.10, 0.0)),
+                         ("bin_blue", (0.575, -0.12, 0.0)),
+                         ("block_red", (0.55, 0.10, floor))])
+    action = Action("Put the red block into the red bin.", "block_red",
+                    object="block_red", target="bin_red", relation="in")
+    vlm = EmbeddedVlm()
+    verdict = vlm.transition_verification(action, start, bin_slid,
+                                          target.rgb)
+    assert verdict.success, verdict.reason
+    verdict = vlm.transition_verification(action, start, other_slid,
+                                          target.rgb)
+    assert not verdict.success
+    assert "the blue bin moved" in verdict.reason, verdict.reason
+
+
 def test_a_block_behind_the_bin_of_its_colour_is_not_in_it():
     """Sorting seed 3: the red block stands on the table behind the red
     bin's corner, one red region with the bin in the image. It is a block

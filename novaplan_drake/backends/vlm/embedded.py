@@ -856,10 +856,14 @@ class EmbeddedVlm:
                         f"mm above the "
                         f"floor (a tight fit wants at most "
                         f"{1000 * c.tight_seated_m:.0f} mm): {where}")
-            if disturbed:
+            # The bin itself may slide as the block lands in it (sorting
+            # seeds 5 and 7: "the blue bin moved 2.5 cm", the block in it);
+            # the block is still in it, and the goal is that.
+            others = [(o, d) for o, d in disturbed if o != action.target]
+            if others:
                 return (False, FailureMode.OTHER,
                         f"the {name} is in the {display_name(action.target)}"
-                        f" ({where}) but {_moved_text(disturbed)}")
+                        f" ({where}) but {_moved_text(others)}")
             return (True, FailureMode.NONE,
                     f"the {name} is in the {display_name(action.target)}: "
                     f"{where}")
