@@ -347,6 +347,13 @@ class FlowGroundingConfig:
     # ... in steps of this (the grasp proposer's voxel).
     top_only_step_m: float = 0.003
     max_grasp_candidates: int = 20
+    # When none of those works, the proposer's next best, up to this many
+    # in all, are checked: its best-scored grasps of a drawer's bar handle
+    # close up and down across the bar (the camera sees its front and top,
+    # not its back) and approach it near-horizontally, beyond the tilt
+    # limit or the arm's reach (search seed 7: all 20; the 30th closes
+    # across the bar from above, 30 degrees from straight down).
+    max_grasp_candidates_fallback: int = 40
     # The pre-grasp pose is this far back along the approach axis, m.
     approach_distance_m: float = 0.08
     retreat_distance_m: float = 0.08
@@ -2091,19 +2098,26 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     candidate turned to approach straight down and close across two faces
     about that centre (across_faces) is tried before them all, and of the
     rest those that close level across faces (closes_across_faces, within
-    `insert_grasp_alignment_deg`) come first.
+    `insert_grasp_alignment_deg`) come first. The first
+    `max_grasp_candidates` are checked; only when none of them works are
+    the proposer's next ones, up to `max_grasp_candidates_fallback`.
     """
     X_WO0 = X_WO_path[0]
+    first_round = config.max_grasp_candidates
     with _Stopwatch(seconds, "backend_grasp"):
-        candidates = proposer.propose_grasps(
+        candidates = list(proposer.propose_grasps(
             object_points_W, scene_points_W, X_FO=X_WO0,
-            max_grasps=config.max_grasp_candidates)
+            max_grasps=max(first_round,
+                           config.max_grasp_candidates_fallback)))
     if not candidates:
         return GraspChoice(False, "the grasp proposer found no grasp on the "
                                   "object's points")
+    head = candidates[:first_round]
     if face_axes_W is not None:
-        candidates = _across_faces(candidates, X_WO0, face_axes_W) + list(
-            candidates)
+        head = _across_faces(head, X_WO0, face_axes_W) + head
+    rest = candidates[first_round:]
+    rounds = [list(enumerate(head)),
+              [(len(head) + k, c) for k, c in enumerate(rest)]]
     support = support_height(object_points_W, scene_points_W, config)
     obstacles = scene_less_object(object_points_W, scene_points_W, config)
     obstacle_tree = cKDTree(obstacles) if obstacles.shape[0] else None
@@ -2116,64 +2130,67 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     retreats = sorted({config.retreat_distance_m,
                        min(config.min_retreat_distance_m,
                            config.retreat_distance_m)}, reverse=True)
-    # The geometric checks first, for every candidate (they are cheap);
-    # then inverse kinematics, in order of preference: the grasps whose
-    # closed fingers also miss what the object is brought beside at its
-    # goal (check_carry_collisions), then the others. The sweep prefers,
-    # never rejects: its obstacles are the ones seen before the object
-    # moved, which the video may move out of the way.
-    clean, swept = [], []
     checked = 0
-    for index, candidate in enumerate(candidates):
-        width = float(candidate.opening if candidate.opening is not None
-                      else candidate.metadata.get("width", 0.05))
-        pregrasp = float(candidate.metadata.get(
-            "pregrasp_opening", width + 2 * config.opening_margin_m))
-        pregrasp = min(max(pregrasp, width), config.max_opening_m)
-        for X_OE in (candidate.X_OG, candidate.X_OG.multiply(half_turn)):
-            checked += 1
-            why, retreat = _check_with_retreats(
-                X_OE, X_WO_path, width, pregrasp, obstacle_tree, obstacles,
-                support, config, None, retreats)
-            if why:
-                rejections.append(f"grasp {index}: {why}")
-                continue
-            sweep = check_carry_collisions(X_OE, X_WO_path, width,
-                                           carry_tree, carry_points, config)
-            if sweep:
-                rejections.append(f"grasp {index}: passed over: {sweep}")
-            (swept if sweep else clean).append(
-                (index, candidate, X_OE, width, pregrasp, sweep, retreat))
-    order = clean + swept
-    if face_axes_W is not None:
-        R_WO0 = X_WO0.rotation()
-        order.sort(key=lambda item: not closes_across_faces(
-            (R_WO0 @ item[2].rotation()).matrix(), face_axes_W[1],
-            config.insert_grasp_alignment_deg))
-    for index, candidate, X_OE, width, pregrasp, sweep, retreat in order:
-        if arm_model is not None:
-            # (Only as short as the geometric checks allowed, or shorter.)
-            why, retreat = _check_with_retreats(
-                X_OE, X_WO_path, width, pregrasp, None, obstacles, support,
-                config, arm_model,
-                [r for r in retreats if r <= retreat])
-        else:
-            why = ""
-        if why:
-            rejections.append(f"grasp {index}: {why}")
-            continue
-        return GraspChoice(
-            True, (f"no grasp's closed fingers miss everything along the "
-                   f"carry ({sweep}); the first otherwise valid one"
-                   if sweep else ""),
-            X_OE=X_OE, width=width, pregrasp_opening=pregrasp,
-            score=float(candidate.score), candidates_checked=checked,
-            rejections=tuple(rejections), retreat_distance_m=retreat)
+    for round_candidates in rounds:
+        # The geometric checks first, for every candidate (they are cheap);
+        # then inverse kinematics, in order of preference: the grasps whose
+        # closed fingers also miss what the object is brought beside at its
+        # goal (check_carry_collisions), then the others. The sweep
+        # prefers, never rejects: its obstacles are the ones seen before the
+        # object moved, which the video may move out of the way.
+        clean, swept = [], []
+        for index, candidate in round_candidates:
+            width = float(candidate.opening if candidate.opening is not None
+                          else candidate.metadata.get("width", 0.05))
+            pregrasp = float(candidate.metadata.get(
+                "pregrasp_opening", width + 2 * config.opening_margin_m))
+            pregrasp = min(max(pregrasp, width), config.max_opening_m)
+            for X_OE in (candidate.X_OG,
+                         candidate.X_OG.multiply(half_turn)):
+                checked += 1
+                why, retreat = _check_with_retreats(
+                    X_OE, X_WO_path, width, pregrasp, obstacle_tree,
+                    obstacles, support, config, None, retreats)
+                if why:
+                    rejections.append(f"grasp {index}: {why}")
+                    continue
+                sweep = check_carry_collisions(X_OE, X_WO_path, width,
+                                               carry_tree, carry_points,
+                                               config)
+                if sweep:
+                    rejections.append(f"grasp {index}: passed over: {sweep}")
+                (swept if sweep else clean).append(
+                    (index, candidate, X_OE, width, pregrasp, sweep, retreat))
+        order = clean + swept
+        if face_axes_W is not None:
+            R_WO0 = X_WO0.rotation()
+            order.sort(key=lambda item: not closes_across_faces(
+                (R_WO0 @ item[2].rotation()).matrix(), face_axes_W[1],
+                config.insert_grasp_alignment_deg))
+        for index, candidate, X_OE, width, pregrasp, sweep, retreat in order:
+            if arm_model is not None:
+                # (Only as short as the geometric checks allowed, or
+                # shorter.)
+                why, retreat = _check_with_retreats(
+                    X_OE, X_WO_path, width, pregrasp, None, obstacles,
+                    support, config, arm_model,
+                    [r for r in retreats if r <= retreat])
+                if why:
+                    rejections.append(f"grasp {index}: {why}")
+                    continue
+            return GraspChoice(
+                True, (f"no grasp's closed fingers miss everything along the "
+                       f"carry ({sweep}); the first otherwise valid one"
+                       if sweep else ""),
+                X_OE=X_OE, width=width, pregrasp_opening=pregrasp,
+                score=float(candidate.score), candidates_checked=checked,
+                rejections=tuple(rejections), retreat_distance_m=retreat)
     if not rejections:
         rejections.append("no candidate")
     return GraspChoice(
         False, f"no reachable, collision-free grasp along the object path "
-               f"({len(candidates)} candidates; first: {rejections[0]})",
+               f"({len(head) + len(rest)} candidates; first: "
+               f"{rejections[0]})",
         candidates_checked=checked, rejections=tuple(rejections))
 
 

@@ -778,6 +778,54 @@ def test_a_grasp_whose_retreat_leaves_the_reach_retreats_less():
     assert "pose 14: the TCP is 0.82 m from the shoulder" in refused.reason
 
 
+def test_the_next_grasps_are_checked_only_when_the_first_all_fail():
+    """Search seed 7: the proposer's 20 best grasps of the left drawer's
+    bar all approached near-horizontally, beyond the tilt limit; its 30th
+    came from above. The next ones (to max_grasp_candidates_fallback) are
+    checked only when none of the first works, so a grasp that worked
+    before is still the one taken."""
+    X_WO_path = [RigidTransform([0.55 + 0.1 * s, 0.09, 0.05])
+                 for s in np.linspace(0.0, 1.0, 8)]
+    sideways = RigidTransform(_handle_grasp_rotation(85.0), [0, 0, 0])
+    from_above = RigidTransform(_handle_grasp_rotation(30.0), [0, 0, 0])
+
+    class Proposer:
+        def __init__(self, good):
+            self.good = set(good)
+            self.asked = None
+
+        def propose_grasps(self, object_points_W, scene_points_W, X_FO,
+                           max_grasps):
+            self.asked = max_grasps
+            return [GraspCandidate(from_above if k in self.good
+                                   else sideways, 1.0 - 0.01 * k,
+                                   opening=0.012)
+                    for k in range(max_grasps)]
+
+    bar_W = np.array([[0.55, y, z] for y in np.linspace(0.04, 0.14, 11)
+                      for z in (0.044, 0.05, 0.056)])
+    table_W = np.array([[x, y, 0.0] for x in np.linspace(0.3, 0.9, 31)
+                        for y in np.linspace(-0.2, 0.4, 31)])
+    config = FlowGroundingConfig()
+    late = Proposer(good=[29])
+    grasp = select_grasp(bar_W, table_W, X_WO_path, late, config,
+                         carry_sweep=False)
+    assert late.asked == config.max_grasp_candidates_fallback == 40
+    assert grasp.success, grasp.reason
+    assert grasp.score == pytest.approx(1.0 - 0.29)
+    # Good ones at 12 and 29: the 12th, as with 20 candidates alone.
+    both = select_grasp(bar_W, table_W, X_WO_path, Proposer(good=[12, 29]),
+                        config, carry_sweep=False)
+    assert both.score == pytest.approx(1.0 - 0.12)
+    only_twenty = dataclasses.replace(config,
+                                      max_grasp_candidates_fallback=20)
+    refused = select_grasp(bar_W, table_W, X_WO_path, Proposer(good=[29]),
+                           only_twenty, carry_sweep=False)
+    assert not refused.success
+    assert "(20 candidates; first: grasp 0: pose 0: approach axis 85 deg" \
+        in refused.reason, refused.reason
+
+
 def test_a_first_pose_reached_only_loosely_is_rejected():
     """The pre-grasp of assembly seed 0's second motion (2026-12-21): the
     path check's IK (1 mm, 1 degree) reached it at the edge of its box,
