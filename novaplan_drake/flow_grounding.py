@@ -357,13 +357,6 @@ class FlowGroundingConfig:
     # The pre-grasp pose is this far back along the approach axis, m.
     approach_distance_m: float = 0.08
     retreat_distance_m: float = 0.08
-    # A grasp whose full retreat (back along the approach axis, from where
-    # the object is let go) leaves the arm's reach or has no IK solution
-    # may retreat this far instead: the fingertip clears a part as thick as
-    # a handle's bar. A drawer pulled toward the camera by a hand that
-    # approaches from the front ends at the edge of the reach (search seed
-    # 7: 0.80 m from the shoulder after 8 cm back; 5 cm was within).
-    min_retreat_distance_m: float = 0.04
     # The approach axis (TCP z) may tilt this far from straight down.
     max_approach_tilt_deg: float = 65.0
     # The gripper's lowest point stays this far above the support, m.
@@ -486,14 +479,6 @@ class FlowGroundingConfig:
     finger_thickness_m: float = 0.032
     fingertip_ahead_of_tcp_m: float = 0.0213
     palm_behind_tcp_m: float = 0.0565
-    # A finger is two parts (models/robotiq_2f85): the tip plate behind the
-    # pad, this thick from the gripping face, from the fingertip back to
-    # finger_linkage_behind_tcp_m, and the linkage, finger_thickness_m
-    # thick, from there to the housing. The support check uses both; the
-    # scene-collision boxes keep the thicker envelope over the whole length
-    # (the cloud is noisy, the margin welcome).
-    fingertip_thickness_m: float = 0.018
-    finger_linkage_behind_tcp_m: float = 0.015
     palm_half_width_x_m: float = 0.035
     palm_half_width_y_m: float = 0.045
     wrist_clearance_m: float = 0.10
@@ -559,7 +544,6 @@ class FlowGroundingConfig:
                 f"'ransac_affine' or 'median_scale', got "
                 f"{self.depth_calibration!r}")
         for name in ("theta_max_deg", "time_scale", "approach_distance_m",
-                     "retreat_distance_m", "min_retreat_distance_m",
                      "max_translational_speed", "max_rotational_speed"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be "
@@ -617,19 +601,6 @@ class FlowGroundingConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"FlowGroundingConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
-        if not 0 <= self.fingertip_thickness_m <= self.finger_thickness_m:
-            raise ValueError(
-                f"FlowGroundingConfig.fingertip_thickness_m must be in [0, "
-                f"finger_thickness_m = {self.finger_thickness_m}], got "
-                f"{self.fingertip_thickness_m}")
-        if not (-self.fingertip_ahead_of_tcp_m
-                <= self.finger_linkage_behind_tcp_m
-                <= self.palm_behind_tcp_m):
-            raise ValueError(
-                f"FlowGroundingConfig.finger_linkage_behind_tcp_m must lie "
-                f"between the fingertip (-{self.fingertip_ahead_of_tcp_m}) "
-                f"and the housing ({self.palm_behind_tcp_m}), got "
-                f"{self.finger_linkage_behind_tcp_m}")
         if not self.insert_cell_m > 0:
             raise ValueError(f"FlowGroundingConfig.insert_cell_m must be "
                              f"> 0, got {self.insert_cell_m}")
@@ -1634,30 +1605,16 @@ class GraspChoice:
     score: float = 0.0
     candidates_checked: int = 0
     rejections: tuple = ()
-    # How far back along the approach axis the hand leaves the object;
-    # None: FlowGroundingConfig.retreat_distance_m.
-    retreat_distance_m: float | None = None
 
 
 def _gripper_corners_E(opening: float, config: FlowGroundingConfig):
-    """The fingers' outer corners in E (16 x 3), for the support check:
-    the tip plate's (fingertip_thickness_m out from the gripping face) and
-    the linkage's (finger_thickness_m). A grasp that closes up and down
-    across a drawer's bar handle has its lower fingertip a few centimetres
-    over the table; one box the linkage's thickness over the whole finger
-    put it 2 mm over (search seed 7: every grasp of the left handle was
-    refused), though the model's fingertip stands 16 mm over."""
+    """The fingers' outer corners in E (8 x 3), for the support check."""
+    outer = opening / 2.0 + config.finger_thickness_m
     half_x = config.pad_width_m / 2.0
-    linkage_z = -config.finger_linkage_behind_tcp_m
-    parts = ((config.fingertip_thickness_m,
-              (config.fingertip_ahead_of_tcp_m, linkage_z)),
-             (config.finger_thickness_m,
-              (linkage_z, -config.palm_behind_tcp_m)))
-    return np.array([[x, y, z] for thickness, ends in parts
-                     for x in (-half_x, half_x)
-                     for y in (-(opening / 2.0 + thickness),
-                               opening / 2.0 + thickness)
-                     for z in ends])
+    return np.array([[x, y, z] for x in (-half_x, half_x)
+                     for y in (-outer, outer)
+                     for z in (config.fingertip_ahead_of_tcp_m,
+                               -config.palm_behind_tcp_m)])
 
 
 def count_points_in_gripper(points_E: np.ndarray, opening: float,
@@ -1868,14 +1825,12 @@ def check_grasp_along_path(X_OE: RigidTransform, X_WO_path, width: float,
                            pregrasp_opening: float, scene_tree,
                            scene_points_W, support_height: float,
                            config: FlowGroundingConfig,
-                           arm_model=None,
-                           retreat_distance: float | None = None) -> str:
+                           arm_model=None) -> str:
     """'' when the grasp works along the whole object path, else why.
 
     The poses: the pre-grasp (approach_distance_m back along the approach
     axis), the grasp, every carried pose X_WO(t) X_OE, and the retreat
-    from the last (`retreat_distance`, default retreat_distance_m, back
-    along the approach axis; it is pose len(X_WO_path) + 2). Each must have its approach axis within
+    from the last. Each must have its approach axis within
     max_approach_tilt_deg of straight down (the FR3's comfortable wrist),
     keep the gripper's fingers above the support, keep the TCP within the
     arm's reach (and, with an arm model, have an inverse-kinematics
@@ -1899,9 +1854,7 @@ def check_grasp_along_path(X_OE: RigidTransform, X_WO_path, width: float,
         near_start = np.linalg.norm(
             X_WO.translation() - X_WO_path[0].translation()) < 0.03
         collide.append(bool(near_start))
-    poses.append(_approach_pose(
-        poses[-1], config.retreat_distance_m if retreat_distance is None
-        else retreat_distance))
+    poses.append(_approach_pose(poses[-1], config.retreat_distance_m))
     openings.append(pregrasp_opening)
     collide.append(False)
     return check_pose_sequence(poses, openings, scene_tree, scene_points_W,
@@ -2127,9 +2080,6 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     carry_tree = cKDTree(carry_points) if carry_points.shape[0] else None
     rejections = []
     half_turn = RigidTransform(RotationMatrix.MakeZRotation(math.pi))
-    retreats = sorted({config.retreat_distance_m,
-                       min(config.min_retreat_distance_m,
-                           config.retreat_distance_m)}, reverse=True)
     checked = 0
     for round_candidates in rounds:
         # The geometric checks first, for every candidate (they are cheap);
@@ -2148,9 +2098,9 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
             for X_OE in (candidate.X_OG,
                          candidate.X_OG.multiply(half_turn)):
                 checked += 1
-                why, retreat = _check_with_retreats(
+                why = check_grasp_along_path(
                     X_OE, X_WO_path, width, pregrasp, obstacle_tree,
-                    obstacles, support, config, None, retreats)
+                    obstacles, support, config, arm_model=None)
                 if why:
                     rejections.append(f"grasp {index}: {why}")
                     continue
@@ -2160,31 +2110,27 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                 if sweep:
                     rejections.append(f"grasp {index}: passed over: {sweep}")
                 (swept if sweep else clean).append(
-                    (index, candidate, X_OE, width, pregrasp, sweep, retreat))
+                    (index, candidate, X_OE, width, pregrasp, sweep))
         order = clean + swept
         if face_axes_W is not None:
             R_WO0 = X_WO0.rotation()
             order.sort(key=lambda item: not closes_across_faces(
                 (R_WO0 @ item[2].rotation()).matrix(), face_axes_W[1],
                 config.insert_grasp_alignment_deg))
-        for index, candidate, X_OE, width, pregrasp, sweep, retreat in order:
-            if arm_model is not None:
-                # (Only as short as the geometric checks allowed, or
-                # shorter.)
-                why, retreat = _check_with_retreats(
-                    X_OE, X_WO_path, width, pregrasp, None, obstacles,
-                    support, config, arm_model,
-                    [r for r in retreats if r <= retreat])
-                if why:
-                    rejections.append(f"grasp {index}: {why}")
-                    continue
+        for index, candidate, X_OE, width, pregrasp, sweep in order:
+            why = "" if arm_model is None else check_grasp_along_path(
+                X_OE, X_WO_path, width, pregrasp, None, obstacles, support,
+                config, arm_model)
+            if why:
+                rejections.append(f"grasp {index}: {why}")
+                continue
             return GraspChoice(
                 True, (f"no grasp's closed fingers miss everything along the "
                        f"carry ({sweep}); the first otherwise valid one"
                        if sweep else ""),
                 X_OE=X_OE, width=width, pregrasp_opening=pregrasp,
                 score=float(candidate.score), candidates_checked=checked,
-                rejections=tuple(rejections), retreat_distance_m=retreat)
+                rejections=tuple(rejections))
     if not rejections:
         rejections.append("no candidate")
     return GraspChoice(
@@ -2192,23 +2138,6 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                f"({len(head) + len(rest)} candidates; first: "
                f"{rejections[0]})",
         candidates_checked=checked, rejections=tuple(rejections))
-
-
-def _check_with_retreats(X_OE, X_WO_path, width, pregrasp, scene_tree,
-                         scene_points_W, support, config, arm_model,
-                         retreats) -> tuple:
-    """(why, retreat): check_grasp_along_path with the first of the
-    `retreats` (longest first) that passes; a shorter one is tried only
-    when the longer failed at the retreat pose itself."""
-    why = "no retreat"
-    retreat_pose = f"pose {len(X_WO_path) + 2}:"
-    for retreat in retreats:
-        why = check_grasp_along_path(
-            X_OE, X_WO_path, width, pregrasp, scene_tree, scene_points_W,
-            support, config, arm_model=arm_model, retreat_distance=retreat)
-        if not why or not why.startswith(retreat_pose):
-            return why, retreat
-    return why, retreats[-1] if retreats else None
 
 
 def _across_faces(candidates, X_WO0: RigidTransform, faces) -> list:
@@ -2307,9 +2236,9 @@ def grasp_carry_path(X_WE_carry, carry_frames, fps: float, grasp: GraspChoice,
                  X_WE_carry[k], int(frame) if frame.is_integer() else -1)
     open_time = path.times[-1]
     path.add(open_time + config.open_duration_s, X_WE_carry[-1])
-    retreat = (config.retreat_distance_m if grasp.retreat_distance_m is None
-               else grasp.retreat_distance_m)
-    path.add_segment(X_WE_carry[-1], _approach_pose(X_WE_carry[-1], retreat),
+    path.add_segment(X_WE_carry[-1],
+                     _approach_pose(X_WE_carry[-1],
+                                    config.retreat_distance_m),
                      config.retreat_duration_s, 4)
     gripper = GripperSchedule(
         times=np.array([0.0, close_time, open_time]),
@@ -3070,7 +2999,6 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         "success": grasp.success, "reason": grasp.reason,
         "score": grasp.score, "width_m": grasp.width,
         "pregrasp_opening_m": grasp.pregrasp_opening,
-        "retreat_distance_m": grasp.retreat_distance_m,
         "candidates_checked": grasp.candidates_checked,
         "rejections": list(grasp.rejections[:10])}
     if not grasp.success:

@@ -719,65 +719,6 @@ def _handle_grasp_rotation(tilt_deg=64.0):
         [-math.sin(a), 0.0, -math.cos(a)]]))
 
 
-def test_the_support_check_follows_the_fingers_two_parts():
-    """The handle grasp's lower fingertip: the tip plate (18 mm out from
-    the pad) stands 14 mm over the table, where one box as thick as the
-    linkage (32 mm) over the whole finger reached 1.6 mm over it, within
-    the 2 mm clearance, and refused every grasp of the handle."""
-    grasp = RigidTransform(_handle_grasp_rotation(), [0.574, 0.09, 0.05])
-    config = FlowGroundingConfig()
-    assert check_pose_sequence([grasp], [0.023], None, None, 0.0,
-                               config) == ""
-    envelope = dataclasses.replace(
-        config, fingertip_thickness_m=config.finger_thickness_m)
-    assert "below the support" in check_pose_sequence(
-        [grasp], [0.023], None, None, 0.0, envelope)
-    # A top-down grasp's fingertips are its lowest points either way.
-    low = RigidTransform(TOP_DOWN, [0.5, 0.0, 0.022])
-    assert "below the support" in check_pose_sequence(
-        [low], [0.05], None, None, 0.0, config)
-    with pytest.raises(ValueError, match="fingertip_thickness_m"):
-        FlowGroundingConfig(fingertip_thickness_m=0.04)
-    with pytest.raises(ValueError, match="finger_linkage_behind_tcp_m"):
-        FlowGroundingConfig(finger_linkage_behind_tcp_m=0.06)
-
-
-def test_a_grasp_whose_retreat_leaves_the_reach_retreats_less():
-    """A drawer pulled 12.6 cm toward the camera by a hand that approaches
-    from the front: the full 8 cm retreat ends 0.82 m from the shoulder
-    (reach 0.80), the shortest, 4 cm, within it; the grasp is kept, and
-    its path retreats 4 cm."""
-    R_WE = _handle_grasp_rotation()
-    X_WO_path = [RigidTransform(R_WE, [0.574 + 0.126 * s, 0.09, 0.0516])
-                 for s in np.linspace(0.0, 1.0, 12)]
-
-    class OneGrasp:
-        def propose_grasps(self, object_points_W, scene_points_W, X_FO,
-                           max_grasps):
-            return [GraspCandidate(RigidTransform(), 1.0, opening=0.012)]
-
-    bar_W = np.array([[0.574, y, z] for y in np.linspace(0.04, 0.14, 11)
-                      for z in (0.046, 0.0516, 0.057)])
-    table_W = np.array([[x, y, 0.0] for x in np.linspace(0.3, 0.9, 31)
-                        for y in np.linspace(-0.2, 0.4, 31)])
-    config = FlowGroundingConfig()
-    grasp = select_grasp(bar_W, table_W, X_WO_path, OneGrasp(), config,
-                         carry_sweep=False)
-    assert grasp.success, grasp.reason
-    assert grasp.retreat_distance_m == config.min_retreat_distance_m
-    times, X_WE, _, _, _ = grasp_carry_path(
-        [X.multiply(grasp.X_OE) for X in X_WO_path], np.arange(12), 16.0,
-        grasp, config)
-    back = X_WE[-1].translation() - X_WE[-2 - 3].translation()
-    assert np.linalg.norm(back) == pytest.approx(0.04, abs=1e-9)
-    # With no shorter retreat allowed the grasp is refused at the retreat.
-    strict = dataclasses.replace(config, min_retreat_distance_m=0.08)
-    refused = select_grasp(bar_W, table_W, X_WO_path, OneGrasp(), strict,
-                           carry_sweep=False)
-    assert not refused.success
-    assert "pose 14: the TCP is 0.82 m from the shoulder" in refused.reason
-
-
 def test_the_next_grasps_are_checked_only_when_the_first_all_fail():
     """Search seed 7: the proposer's 20 best grasps of the left drawer's
     bar all approached near-horizontally, beyond the tilt limit; its 30th
