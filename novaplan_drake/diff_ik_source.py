@@ -10,6 +10,7 @@ out of reach, a limit would be crossed or the arm stops following.
 
 import copy
 import dataclasses as dc
+import math
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -98,6 +99,27 @@ class DifferentialIkConfig:
     # Check the trajectory's poses with full IK before moving (number of
     # evenly spaced samples, 0 to skip).
     reachability_samples: int = 5
+    # The search by touch, in a trajectory's search_window (the descent
+    # into a tight opening). A camera puts the opening 1-2 mm off (at 0.7
+    # m a pixel is 1.6 mm); a peg 1.2 mm off a hole with 0.75 mm clearance
+    # a side rested on its chamfer, the descent pressed it with 25 N and
+    # tipped it 4 degrees in the fingers, the gripper opened on schedule
+    # and the peg fell in tilted 12.5 degrees and wedged (assembly seed 1).
+    # When the measured TCP stands `search_stall_m` above the command
+    # there (world z: it rests on something), the path's clock stops (the
+    # release waits), the command presses `search_press_m` below the
+    # measured TCP and circles out on a spiral about where it stalled
+    # (`search_pitch_m` more radius a turn, at `search_speed` m/s) until
+    # the TCP is `search_entry_m` below where it stalled: in. The rest of
+    # the path keeps that offset. Past `search_max_radius_m` the search
+    # gives up and the path goes on as it was.
+    search_enabled: bool = True
+    search_stall_m: float = 0.0015
+    search_press_m: float = 0.002
+    search_pitch_m: float = 0.0005
+    search_speed: float = 0.006
+    search_max_radius_m: float = 0.0025
+    search_entry_m: float = 0.003
 
     def __post_init__(self):
         if not 0.0 < self.min_time_scale <= 1.0:
@@ -109,6 +131,12 @@ class DifferentialIkConfig:
         for name in ("max_time_behind", "slow_down_lookahead"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be >= 0, "
+                                 f"got {getattr(self, name)}")
+        for name in ("search_stall_m", "search_press_m", "search_pitch_m",
+                     "search_speed", "search_max_radius_m",
+                     "search_entry_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DifferentialIkConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
 
 
@@ -143,6 +171,57 @@ class TrackingState:
     # while the command lags (DifferentialIkConfig.slow_down_error).
     path_time: float = 0.0
     time_behind: float = 0.0
+    # The search by touch (DifferentialIkConfig.search_*): "" before it,
+    # then "searching", "entered" or "given up"; where it stalled (the
+    # measured TCP's height, and the path's time), the spiral's angle, the
+    # offset the path keeps, and the seconds the path's clock was held.
+    search_phase: str = ""
+    search_stall_z: float = 0.0
+    search_stall_time: float = 0.0
+    search_angle: float = 0.0
+    search_offset: np.ndarray = dc.field(default_factory=lambda: np.zeros(3))
+    search_seconds: float = 0.0
+
+
+def search_report(tracking: TrackingState) -> str:
+    """What the search by touch did, for the motion's notes ('' if none
+    was made)."""
+    if not tracking.search_phase:
+        return ""
+    offset = 1000 * float(np.linalg.norm(tracking.search_offset[:2]))
+    if tracking.search_phase == "entered":
+        return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
+                f"s; searched by touch {tracking.search_seconds:.1f} s and "
+                f"went in {offset:.1f} mm from where it stalled")
+    return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
+            f"s; searched by touch {tracking.search_seconds:.1f} s out to "
+            f"{offset:.1f} mm ({tracking.search_phase})")
+
+
+def spiral_offset(angle: float, pitch: float) -> np.ndarray:
+    """The search spiral's point (x, y, 0) at `angle` (rad): an
+    Archimedean spiral whose radius grows `pitch` a turn."""
+    radius = pitch * angle / (2.0 * math.pi)
+    return np.array([radius * math.cos(angle), radius * math.sin(angle),
+                     0.0])
+
+
+def advance_spiral(angle: float, distance: float, pitch: float) -> float:
+    """The spiral's angle after moving `distance` along it (near the
+    centre, at least as fast as a circle of radius pitch / 2 pi)."""
+    radius = max(pitch * angle / (2.0 * math.pi), pitch / (2.0 * math.pi))
+    return angle + distance / radius
+
+
+def resume_time(trajectory: PoseTrajectory, start: float, end: float,
+                height: float) -> float:
+    """The first trajectory time in [start, end] whose TCP is at most
+    `height` high (the descent goes on from where the TCP got to), else
+    `end`."""
+    for time, X_WE in zip(trajectory.times, trajectory.X_WE):
+        if start <= time <= end and X_WE.translation()[2] <= height:
+            return float(time)
+    return float(end)
 
 
 def commanded_state(tracking: "TrackingState", time: float, period: float):
@@ -288,6 +367,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
         self._config = config
         self._plant = model.plant
         self._plant_context = self._plant.CreateDefaultContext()
+        # (The measured posture's, for the search by touch.)
+        self._measured_context = self._plant.CreateDefaultContext()
         self._frame = model.tcp_frame()
         num_joints = model.num_joints
         self._num_joints = num_joints
@@ -396,6 +477,10 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.time_behind = 0.0
         new.reachable_through = 0
         new.unreachable_index = -1
+        new.search_phase = ""
+        new.search_angle = 0.0
+        new.search_offset = np.zeros(3)
+        new.search_seconds = 0.0
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -462,12 +547,17 @@ class DifferentialIkTrajectorySource(LeafSystem):
         plant.SetPositions(plant_context, new.q)
         X_WE_now = plant.CalcRelativeTransform(
             plant_context, plant.world_frame(), self._frame)
-        # The path's clock: real time less what slowing has lost (exactly
-        # real time while nothing slowed it).
-        path_time = elapsed - new.time_behind
+        # The path's clock: real time less what slowing has lost and the
+        # search by touch held (exactly real time while neither did).
+        path_time = elapsed - new.time_behind - new.search_seconds
+        X_WE_search = self._search_target(new, q_measured, X_WE_now,
+                                          path_time)
+        path_time = elapsed - new.time_behind - new.search_seconds
         new.path_time = path_time
-        scale = time_scale(*pose_error(
-            X_WE_now, interpolate_pose(trajectory, path_time)), config)
+        scale = 1.0
+        if X_WE_search is None:
+            scale = time_scale(*pose_error(
+                X_WE_now, self._path_pose(new, path_time)), config)
         # Past the path's end the settle time is the wait, not slowing.
         if scale < 1.0 and (path_time > trajectory.duration
                             or not self._reachable_ahead(new)):
@@ -481,8 +571,9 @@ class DifferentialIkTrajectorySource(LeafSystem):
                 f"{trajectory.id}: slowed to follow it, the command fell "
                 f"{new.time_behind:.1f} s behind its schedule"))
             return
-        X_WE_next = interpolate_pose(trajectory,
-                                     path_time + scale * config.period)
+        X_WE_next = (X_WE_search if X_WE_search is not None
+                     else self._path_pose(new, path_time
+                                          + scale * config.period))
         new.time_behind += (1.0 - scale) * config.period
         translation_error, rotation_error = pose_error(X_WE_now, X_WE_next)
         new.peak_pose_error = max(new.peak_pose_error, translation_error)
@@ -543,6 +634,62 @@ class DifferentialIkTrajectorySource(LeafSystem):
                 f"{trajectory.id}: the TCP lags the path by "
                 f"{translation_error * 1000:.1f} mm and "
                 f"{np.rad2deg(rotation_error):.1f} deg{detail}"))
+
+    def _path_pose(self, new: TrackingState, path_time: float):
+        """The trajectory's pose at `path_time`, moved by the offset a
+        search by touch went in at."""
+        X_WE = interpolate_pose(new.trajectory, path_time)
+        if new.search_phase != "entered":
+            return X_WE
+        return RigidTransform(X_WE.rotation(),
+                              X_WE.translation() + new.search_offset)
+
+    def _search_target(self, new: TrackingState, q_measured, X_WE_now,
+                       path_time: float):
+        """The command's next pose while the search by touch runs, else
+        None (DifferentialIkConfig.search_*). Starts, advances and ends the
+        search in `new`."""
+        config = self._config
+        window = new.trajectory.search_window
+        if (not config.search_enabled or window is None
+                or new.search_phase in ("entered", "given up")):
+            return None
+        if not new.search_phase and not window[0] <= path_time <= window[1]:
+            return None
+        plant, context = self._plant, self._measured_context
+        plant.SetPositions(context, q_measured)
+        z_measured = float(plant.CalcRelativeTransform(
+            context, plant.world_frame(), self._frame).translation()[2])
+        if not new.search_phase:
+            if z_measured - X_WE_now.translation()[2] < config.search_stall_m:
+                return None
+            new.search_phase = "searching"
+            new.search_stall_z = z_measured
+            new.search_stall_time = path_time
+            new.search_angle = 0.0
+        if z_measured < new.search_stall_z - config.search_entry_m:
+            # In: the path goes on from where it is as low as the TCP, the
+            # search's offset kept.
+            new.search_phase = "entered"
+            resume = resume_time(new.trajectory, new.search_stall_time,
+                                 window[1], z_measured)
+            new.search_seconds -= resume - new.search_stall_time
+            return None
+        offset = spiral_offset(new.search_angle, config.search_pitch_m)
+        if float(np.linalg.norm(offset)) > config.search_max_radius_m:
+            new.search_phase = "given up"
+            new.search_offset = offset
+            return None
+        new.search_seconds += config.period
+        new.search_angle = advance_spiral(
+            new.search_angle, config.search_speed * config.period,
+            config.search_pitch_m)
+        new.search_offset = spiral_offset(new.search_angle,
+                                          config.search_pitch_m)
+        X_stall = interpolate_pose(new.trajectory, new.search_stall_time)
+        p = X_stall.translation() + new.search_offset
+        p[2] = min(z_measured, new.search_stall_z) - config.search_press_m
+        return RigidTransform(X_stall.rotation(), p)
 
     # ----- outputs -----
 

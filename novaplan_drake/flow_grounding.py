@@ -3012,6 +3012,16 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         "frame_indices": [int(k) for k in video_frames],
         "path_frame_indices": path_frames, "time_scale": scale,
         "fps": float(video.fps)})
+    fit = quality.get("insertion_fit", {})
+    if fit.get("applied") and "descent_s" in fit and times_s is not None:
+        # The descent in the motion's clock: the carry plays the refitted
+        # path's times scale / time_scale slower and ends where the gripper
+        # opens.
+        stretch = scale / config.time_scale
+        release = float(gripper.times[-1])
+        quality["insertion_search_window_s"] = [
+            release - stretch * (float(times_s[-1]) - fit["descent_s"][0]),
+            release]
     return GroundedMotion(
         id=reference.id, source=source, valid=True, times=times, X_WE=X_WE,
         gripper=gripper, X_OE=grasp.X_OE, quality=quality)

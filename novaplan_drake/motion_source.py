@@ -51,6 +51,7 @@ from novaplan_drake.diff_ik_source import (
     check_trajectory_speeds,
     commanded_state,
     pose_error,
+    search_report,
     solve_pose_ik,
 )
 from novaplan_drake.planning.transit import (
@@ -253,8 +254,12 @@ def grounded_pose_trajectory(motion: GroundedMotion) -> PoseTrajectory:
     if gripper is not None and start != 0.0:
         gripper = GripperSchedule(np.asarray(gripper.times) - start,
                                   np.asarray(gripper.openings))
+    window = motion.quality.get("insertion_search_window_s")
+    if window is not None:
+        window = (float(window[0]) - start, float(window[1]) - start)
     return PoseTrajectory(id=motion.id, times=times - start,
-                          X_WE=tuple(motion.X_WE), gripper=gripper)
+                          X_WE=tuple(motion.X_WE), gripper=gripper,
+                          search_window=window)
 
 
 def _classify_tracking_failure(reason: str) -> str:
@@ -752,6 +757,10 @@ class MotionSource(LeafSystem):
         new.tracking = tracking
         new.gripper_opening = tracking.gripper_opening
         elapsed = now - new.phase_start_time
+        if tracking.status != MotionStatus.RUNNING:
+            report = search_report(tracking)
+            if report:
+                new.notes = new.notes + (report,)
         if tracking.status == MotionStatus.FAILED:
             kind = _classify_tracking_failure(tracking.reason)
             self._fail(new, now, f"{kind}: {phase} of motion "
@@ -764,7 +773,7 @@ class MotionSource(LeafSystem):
                         or new.phase != phase):  # failed, maybe backing off
                     return
             limit = (new.phase_trajectory.duration + config.ik.settle_time
-                     + config.timeout_margin)
+                     + config.timeout_margin + tracking.search_seconds)
             if elapsed > limit:
                 self._fail(new, now, (
                     f"{FailureKind.TIMEOUT}: {phase} of motion "

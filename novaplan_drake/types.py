@@ -260,11 +260,20 @@ class PoseTrajectory(_Immutable):
     times: np.ndarray  # N seconds, strictly increasing, times[0] == 0
     X_WE: tuple  # N RigidTransform
     gripper: GripperSchedule | None = None
+    # (from, to) seconds: a descent into a tight opening, where the
+    # differential-IK source searches for the opening by touch if the
+    # descent stalls (DifferentialIkConfig.search_*); None: no search.
+    search_window: tuple | None = None
 
     def __post_init__(self):
         _require(self.times.ndim == 1 and len(self.X_WE) == self.times.size,
                  f"PoseTrajectory: {self.times.size} times but "
                  f"{len(self.X_WE)} poses")
+        if self.search_window is not None:
+            window = tuple(float(t) for t in self.search_window)
+            _require(len(window) == 2 and 0.0 <= window[0] < window[1],
+                     f"PoseTrajectory.search_window must be (from, to) "
+                     f"with 0 <= from < to, got {self.search_window}")
         if self.times.size:
             _require(abs(float(self.times[0])) < 1e-12,
                      f"PoseTrajectory.times must start at 0, got "

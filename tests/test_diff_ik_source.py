@@ -10,6 +10,7 @@ import unittest
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.tree import JacobianWrtVariable
 
 from arm_fixtures import make_model
 from novaplan_drake.diff_ik_source import (
@@ -341,3 +342,96 @@ class TestRecordedCarry(_SourceHarness, unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TestSearchByTouch(_SourceHarness, unittest.TestCase):
+    """The search for a tight opening by touch. The arm follows the command
+    except that its TCP rests on a rim 10 mm below the start until the
+    command comes within `capture` of the opening's axis (a peg over a hole
+    with 0.75 mm clearance whose camera fit put it 1.4 mm off); from then
+    on it follows freely (in)."""
+
+    rim_drop = 0.010
+    capture = 0.0005
+    setUp = TestDifferentialIkTrajectorySource.setUp
+
+    def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400):
+        X_start = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
+                                 self.X_WE0.translation())
+        q_start = solve_pose_ik(self.model, X_start, self.q0)
+        self._set_measured(q_start)
+        self.dut.ExecuteInitializationEvents(self.context)
+        descent = straight_line(X_start, [0.0, 0.0, -0.03], 2.0)
+        schedule = GripperSchedule(np.array([0.0, 2.0]),
+                                   np.array([0.0, 0.085]))
+        trajectory = PoseTrajectory(
+            id=1, times=descent.times, X_WE=descent.X_WE, gripper=schedule,
+            search_window=search_window)
+        self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
+        rim_z = X_start.translation()[2] - self.rim_drop
+        hole_xy = X_start.translation()[:2] + np.asarray(hole_offset)
+        plant = self.model.plant
+        plant_context = plant.CreateDefaultContext()
+        inside, openings_while_searching = False, []
+        for _ in range(steps):
+            q = self.dut.GetOutputPort("q_desired").Eval(self.context)
+            X = self._tcp(q)
+            p = X.translation()
+            inside = inside or (p[2] <= rim_z and np.linalg.norm(
+                p[:2] - hole_xy) <= self.capture)
+            if not inside and p[2] < rim_z:
+                # Resting on the rim: the measured TCP is lifted onto it.
+                plant.SetPositions(plant_context, q)
+                J = plant.CalcJacobianTranslationalVelocity(
+                    plant_context, JacobianWrtVariable.kQDot,
+                    self.model.tcp_frame(), np.zeros(3), plant.world_frame(),
+                    plant.world_frame())
+                q = q + np.linalg.pinv(J) @ np.array([0.0, 0.0,
+                                                      rim_z - p[2]])
+            self._set_measured(q)
+            self._step(1, follow=False)
+            tracking = self._tracking()
+            if tracking.search_phase == "searching":
+                openings_while_searching.append(
+                    self.dut.GetOutputPort("gripper_opening").Eval(
+                        self.context)[0])
+            if tracking.status in (MotionStatus.DONE, MotionStatus.FAILED):
+                break
+        return X_start, self._tracking(), inside, openings_while_searching
+
+    def test_a_stalled_descent_finds_the_opening_and_keeps_its_offset(self):
+        from novaplan_drake.diff_ik_source import search_report
+        X_start, tracking, inside, openings = self._run_into(
+            [0.0012, -0.0008])
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertTrue(inside)
+        self.assertEqual(tracking.search_phase, "entered")
+        np.testing.assert_allclose(tracking.search_offset[:2],
+                                   [0.0012, -0.0008], atol=self.capture)
+        # The gripper stayed closed while it searched (the release waits).
+        self.assertTrue(openings)
+        self.assertEqual(max(openings), 0.0)
+        # The rest of the descent kept the offset, to the path's depth.
+        p_final = self._tcp(tracking.q).translation()
+        np.testing.assert_allclose(
+            p_final[:2] - X_start.translation()[:2], tracking.search_offset[:2],
+            atol=1e-3)
+        self.assertAlmostEqual(p_final[2], X_start.translation()[2] - 0.03,
+                               delta=1e-3)
+        self.assertIn("went in", search_report(tracking))
+
+    def test_an_opening_beyond_the_spiral_is_given_up(self):
+        from novaplan_drake.diff_ik_source import search_report
+        _, tracking, inside, _ = self._run_into([0.004, 0.0], steps=4000)
+        self.assertFalse(inside)
+        self.assertEqual(tracking.search_phase, "given up")
+        self.assertLessEqual(np.linalg.norm(tracking.search_offset),
+                             self.config.search_max_radius_m + 1e-4)
+        self.assertIn("given up", search_report(tracking))
+
+    def test_without_a_window_there_is_no_search(self):
+        _, tracking, inside, openings = self._run_into([0.0012, -0.0008],
+                                                       search_window=None)
+        self.assertFalse(inside)
+        self.assertEqual(tracking.search_phase, "")
+        self.assertEqual(openings, [])

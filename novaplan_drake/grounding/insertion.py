@@ -374,7 +374,9 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     `insert_min_sectors` sectors (a tight opening, not a bin). A loose
     opening whose rim the carry passes through (`rim_crossings`) keeps the
     video's place and yaw but is reached over the rim by insertion_path
-    (summary["over_rim"], with times_s; `insert_over_open_rim`).
+    (summary["over_rim"], with times_s; `insert_over_open_rim`). A
+    refitted path's summary["descent_s"] is its descent into the opening
+    (from, to) in times_s.
     """
     summary = {"applied": False}
     if not config.insert_fit or len(X_WO_path) < 2:
@@ -484,7 +486,11 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                                        rim_top, config)
     path, times = insertion_path(X_WO0, centre, goal, video_yaw + turn,
                                  bottom_height, transfer_bottom, config)
+    # The descent into the opening (insertion_path's last leg), for the
+    # search by touch that the motion source makes when it stalls there.
+    descent = (transfer_bottom - final_bottom) / config.insert_descent_speed_m_s
     summary.update(applied=True, rim_top_m=rim_top,
+                   descent_s=[float(times[-1] - descent), float(times[-1])],
                    final_bottom_m=final_bottom,
                    transfer_bottom_m=transfer_bottom,
                    tilt_removed_deg=tilt)
