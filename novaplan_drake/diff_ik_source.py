@@ -174,13 +174,16 @@ class TrackingState:
     # The search by touch (DifferentialIkConfig.search_*): "" before it,
     # then "searching", "entered" or "given up"; where it stalled (the
     # measured TCP's height, and the path's time), the spiral's angle, the
-    # offset the path keeps, and the seconds the path's clock was held.
+    # offset the path keeps, the seconds the path's clock was held, and
+    # how far it then skipped ahead (to where the path is as low as the
+    # TCP that went in).
     search_phase: str = ""
     search_stall_z: float = 0.0
     search_stall_time: float = 0.0
     search_angle: float = 0.0
     search_offset: np.ndarray = dc.field(default_factory=lambda: np.zeros(3))
     search_seconds: float = 0.0
+    search_skipped: float = 0.0
 
 
 def search_report(tracking: TrackingState) -> str:
@@ -481,6 +484,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_angle = 0.0
         new.search_offset = np.zeros(3)
         new.search_seconds = 0.0
+        new.search_skipped = 0.0
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -549,10 +553,12 @@ class DifferentialIkTrajectorySource(LeafSystem):
             plant_context, plant.world_frame(), self._frame)
         # The path's clock: real time less what slowing has lost and the
         # search by touch held (exactly real time while neither did).
-        path_time = elapsed - new.time_behind - new.search_seconds
+        path_time = (elapsed - new.time_behind - new.search_seconds
+                     + new.search_skipped)
         X_WE_search = self._search_target(new, q_measured, X_WE_now,
                                           path_time)
-        path_time = elapsed - new.time_behind - new.search_seconds
+        path_time = (elapsed - new.time_behind - new.search_seconds
+                     + new.search_skipped)
         new.path_time = path_time
         scale = 1.0
         if X_WE_search is None:
@@ -673,7 +679,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
             new.search_phase = "entered"
             resume = resume_time(new.trajectory, new.search_stall_time,
                                  window[1], z_measured)
-            new.search_seconds -= resume - new.search_stall_time
+            new.search_skipped = resume - new.search_stall_time
             return None
         offset = spiral_offset(new.search_angle, config.search_pitch_m)
         if float(np.linalg.norm(offset)) > config.search_max_radius_m:

@@ -419,6 +419,10 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         self.assertAlmostEqual(p_final[2], X_start.translation()[2] - 0.03,
                                delta=1e-3)
         self.assertIn("went in", search_report(tracking))
+        # It searched (the clock held) for as long as the spiral took to
+        # reach the opening at the search's speed, give or take a turn.
+        self.assertGreater(tracking.search_seconds, 0.3)
+        self.assertGreaterEqual(tracking.search_skipped, 0.0)
 
     def test_an_opening_beyond_the_spiral_is_given_up(self):
         from novaplan_drake.diff_ik_source import search_report
