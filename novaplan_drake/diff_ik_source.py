@@ -186,6 +186,14 @@ class TrackingState:
     search_skipped: float = 0.0
 
 
+def path_clock(tracking: TrackingState, elapsed: float) -> float:
+    """The path's time after `elapsed` seconds of execution: real time
+    less what slowing has lost and the search by touch held, plus what the
+    search skipped (exactly real time while none of them did)."""
+    return (elapsed - tracking.time_behind - tracking.search_seconds
+            + tracking.search_skipped)
+
+
 def search_report(tracking: TrackingState) -> str:
     """What the search by touch did, for the motion's notes ('' if none
     was made)."""
@@ -551,14 +559,10 @@ class DifferentialIkTrajectorySource(LeafSystem):
         plant.SetPositions(plant_context, new.q)
         X_WE_now = plant.CalcRelativeTransform(
             plant_context, plant.world_frame(), self._frame)
-        # The path's clock: real time less what slowing has lost and the
-        # search by touch held (exactly real time while neither did).
-        path_time = (elapsed - new.time_behind - new.search_seconds
-                     + new.search_skipped)
+        # (The search may hold or skip the clock: read it again after.)
         X_WE_search = self._search_target(new, q_measured, X_WE_now,
-                                          path_time)
-        path_time = (elapsed - new.time_behind - new.search_seconds
-                     + new.search_skipped)
+                                          path_clock(new, elapsed))
+        path_time = path_clock(new, elapsed)
         new.path_time = path_time
         scale = 1.0
         if X_WE_search is None:

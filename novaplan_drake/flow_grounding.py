@@ -3013,7 +3013,7 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         "path_frame_indices": path_frames, "time_scale": scale,
         "fps": float(video.fps)})
     fit = quality.get("insertion_fit", {})
-    if fit.get("applied") and "descent_s" in fit and times_s is not None:
+    if "descent_s" in fit:  # (only a refitted path's summary has it)
         # The descent in the motion's clock: the carry plays the refitted
         # path's times scale / time_scale slower and ends where the gripper
         # opens.
