@@ -113,6 +113,13 @@ class DifferentialIkConfig:
     # the TCP is `search_entry_m` below where it stalled: in. The rest of
     # the path keeps that offset. Past `search_max_radius_m` the search
     # gives up and the path goes on as it was.
+    # While it circles, the command also turns back and forth about the
+    # vertical through the TCP (`search_turn_rad` either way, a full swing
+    # each `search_turn_period` s; the turn it went in at is kept too): no
+    # shift mends a turn, and a 36 mm square peg with 0.75 mm a side goes
+    # in only within 2.4 degrees of its hole's sides when centred (0.8 at
+    # 0.5 mm off), where the fit brought it 2.0 degrees off and the rim
+    # turned it to 3.4 (assembly seed 2). 0 turns it not at all.
     search_enabled: bool = True
     search_stall_m: float = 0.0015
     search_press_m: float = 0.002
@@ -120,6 +127,8 @@ class DifferentialIkConfig:
     search_speed: float = 0.006
     search_max_radius_m: float = 0.0025
     search_entry_m: float = 0.003
+    search_turn_rad: float = math.radians(4.0)
+    search_turn_period: float = 1.5
 
     def __post_init__(self):
         if not 0.0 < self.min_time_scale <= 1.0:
@@ -134,10 +143,13 @@ class DifferentialIkConfig:
                                  f"got {getattr(self, name)}")
         for name in ("search_stall_m", "search_press_m", "search_pitch_m",
                      "search_speed", "search_max_radius_m",
-                     "search_entry_m"):
+                     "search_entry_m", "search_turn_period"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
+        if not 0.0 <= self.search_turn_rad <= math.pi / 4:
+            raise ValueError(f"DifferentialIkConfig.search_turn_rad must be "
+                             f"in [0, pi/4], got {self.search_turn_rad}")
 
 
 @dc.dataclass
@@ -174,7 +186,7 @@ class TrackingState:
     # The search by touch (DifferentialIkConfig.search_*): "" before it,
     # then "searching", "entered" or "given up"; where it stalled (the
     # measured TCP's height, and the path's time), the spiral's angle, the
-    # offset the path keeps, the seconds the path's clock was held, and
+    # offset and turn about the vertical the path keeps, the seconds the path's clock was held, and
     # how far it then skipped ahead (to where the path is as low as the
     # TCP that went in).
     search_phase: str = ""
@@ -182,6 +194,7 @@ class TrackingState:
     search_stall_time: float = 0.0
     search_angle: float = 0.0
     search_offset: np.ndarray = dc.field(default_factory=lambda: np.zeros(3))
+    search_turn: float = 0.0
     search_seconds: float = 0.0
     search_skipped: float = 0.0
 
@@ -203,7 +216,9 @@ def search_report(tracking: TrackingState) -> str:
     if tracking.search_phase == "entered":
         return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
                 f"s; searched by touch {tracking.search_seconds:.1f} s and "
-                f"went in {offset:.1f} mm from where it stalled")
+                f"went in {offset:.1f} mm and "
+                f"{math.degrees(tracking.search_turn):.1f} deg from where it "
+                f"stalled")
     return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
             f"s; searched by touch {tracking.search_seconds:.1f} s out to "
             f"{offset:.1f} mm ({tracking.search_phase})")
@@ -491,6 +506,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_phase = ""
         new.search_angle = 0.0
         new.search_offset = np.zeros(3)
+        new.search_turn = 0.0
         new.search_seconds = 0.0
         new.search_skipped = 0.0
         if trajectory.times.size == 0:
@@ -646,13 +662,14 @@ class DifferentialIkTrajectorySource(LeafSystem):
                 f"{np.rad2deg(rotation_error):.1f} deg{detail}"))
 
     def _path_pose(self, new: TrackingState, path_time: float):
-        """The trajectory's pose at `path_time`, moved by the offset a
-        search by touch went in at."""
+        """The trajectory's pose at `path_time`, moved by the offset and
+        turned by the turn a search by touch went in at."""
         X_WE = interpolate_pose(new.trajectory, path_time)
         if new.search_phase != "entered":
             return X_WE
-        return RigidTransform(X_WE.rotation(),
-                              X_WE.translation() + new.search_offset)
+        return RigidTransform(
+            RotationMatrix.MakeZRotation(new.search_turn) @ X_WE.rotation(),
+            X_WE.translation() + new.search_offset)
 
     def _search_target(self, new: TrackingState, q_measured, X_WE_now,
                        path_time: float):
@@ -696,10 +713,15 @@ class DifferentialIkTrajectorySource(LeafSystem):
             config.search_pitch_m)
         new.search_offset = spiral_offset(new.search_angle,
                                           config.search_pitch_m)
+        new.search_turn = config.search_turn_rad * math.sin(
+            2.0 * math.pi * new.search_seconds / config.search_turn_period)
         X_stall = interpolate_pose(new.trajectory, new.search_stall_time)
         p = X_stall.translation() + new.search_offset
         p[2] = min(z_measured, new.search_stall_z) - config.search_press_m
-        return RigidTransform(X_stall.rotation(), p)
+        # Turned about the vertical through the TCP (the held object's
+        # axis, near enough), not about the world's origin.
+        return RigidTransform(RotationMatrix.MakeZRotation(
+            new.search_turn) @ X_stall.rotation(), p)
 
     # ----- outputs -----
 

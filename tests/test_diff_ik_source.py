@@ -67,6 +67,14 @@ class TestPureFunctions(unittest.TestCase):
             with self.assertRaisesRegex(ValueError, name):
                 DifferentialIkConfig(**{name: value})
 
+    def test_bad_search_settings_name_the_field(self):
+        for name, value in (("search_speed", 0.0), ("search_pitch_m", -0.001),
+                            ("search_turn_period", 0.0),
+                            ("search_turn_rad", -0.01),
+                            ("search_turn_rad", 1.0)):
+            with self.assertRaisesRegex(ValueError, name):
+                DifferentialIkConfig(**{name: value})
+
     def test_time_scale(self):
         """The path's clock runs at real time up to the slow-down lag, then
         slows linearly to min_time_scale at the lag limit."""
@@ -344,6 +352,12 @@ if __name__ == "__main__":
     unittest.main()
 
 
+def _turn_from(X_a: RigidTransform, X_b: RigidTransform) -> float:
+    """The turn about the world's vertical from X_a's rotation to X_b's."""
+    R = (X_b.rotation() @ X_a.rotation().inverse()).matrix()
+    return float(np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1]))
+
+
 class TestSearchByTouch(_SourceHarness, unittest.TestCase):
     """The search for a tight opening by touch. The arm follows the command
     except that its TCP rests on a rim 10 mm below the start until the
@@ -355,7 +369,12 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
     capture = 0.0005
     setUp = TestDifferentialIkTrajectorySource.setUp
 
-    def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400):
+    def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400,
+                  hole_turn=None, capture_turn=np.radians(1.0)):
+        """Runs the descent over the opening `hole_offset` (m) off the start
+        and, where `hole_turn` (rad) is given, turned that far about the
+        vertical: then it goes in only within `capture_turn` of that turn
+        too (a square peg over a square hole)."""
         X_start = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
                                  self.X_WE0.translation())
         q_start = solve_pose_ik(self.model, X_start, self.q0)
@@ -378,7 +397,9 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
             X = self._tcp(q)
             p = X.translation()
             inside = inside or (p[2] <= rim_z and np.linalg.norm(
-                p[:2] - hole_xy) <= self.capture)
+                p[:2] - hole_xy) <= self.capture and (
+                    hole_turn is None or abs(_turn_from(X_start, X)
+                                             - hole_turn) <= capture_turn))
             if not inside and p[2] < rim_z:
                 # Resting on the rim: the measured TCP is lifted onto it.
                 plant.SetPositions(plant_context, q)
@@ -432,6 +453,28 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         self.assertLessEqual(np.linalg.norm(tracking.search_offset),
                              self.config.search_max_radius_m + 1e-4)
         self.assertIn("given up", search_report(tracking))
+
+    def test_a_turned_opening_is_found_by_turning_and_the_turn_is_kept(self):
+        X_start, tracking, inside, _ = self._run_into(
+            [0.0008, 0.0], hole_turn=np.radians(2.5), steps=4000)
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertTrue(inside)
+        self.assertEqual(tracking.search_phase, "entered")
+        self.assertAlmostEqual(np.degrees(tracking.search_turn), 2.5,
+                               delta=1.0)
+        # The rest of the descent kept the turn (and stayed upright).
+        X_final = self._tcp(tracking.q)
+        self.assertAlmostEqual(np.degrees(_turn_from(X_start, X_final)),
+                               np.degrees(tracking.search_turn), delta=0.3)
+        self.assertLess(abs(X_final.rotation().matrix()[2, 2] + 1.0), 1e-3)
+
+    def test_without_turning_a_turned_opening_is_not_found(self):
+        self.setUp(DifferentialIkConfig(search_turn_rad=0.0))
+        _, tracking, inside, _ = self._run_into(
+            [0.0008, 0.0], hole_turn=np.radians(2.5), steps=4000)
+        self.assertFalse(inside)
+        self.assertEqual(tracking.search_phase, "given up")
+        self.assertEqual(tracking.search_turn, 0.0)
 
     def test_without_a_window_there_is_no_search(self):
         _, tracking, inside, openings = self._run_into([0.0012, -0.0008],
