@@ -424,6 +424,9 @@ class NovaPlanPlanner(LeafSystem):
         if state.phase == Phase.EXECUTE:
             status = MotionStatus(int(round(self._motion_status.Eval(
                 context)[0])))
+            if status in (MotionStatus.DONE, MotionStatus.FAILED) and (
+                    state.executed_motion_id == state.reference.id):
+                self._record_execution(state, context)
             if status == MotionStatus.DONE and (
                     state.executed_motion_id == state.reference.id):
                 state.step_command = StepCommand.HOLD
@@ -451,6 +454,25 @@ class NovaPlanPlanner(LeafSystem):
         if state.phase == Phase.RECOVER:
             return self._recover(state, context, now)
         return True
+
+    def _record_execution(self, state, context):
+        """execution_<motion id>.json in the step's folder: how the source
+        ended the motion and its notes (a search by touch, a back-off),
+        for a run's reader; kept for motions that succeed too."""
+        if not self._motion_report.HasValue(context):
+            return
+        report = self._motion_report.Eval(context)
+        if report.motion_id != state.executed_motion_id:
+            return
+        self._recorder.write_json(
+            state.step, f"execution_{report.motion_id}.json", {
+                "motion_id": report.motion_id,
+                "status": MotionStatus(report.status).name.lower(),
+                "reason": report.reason,
+                "failure_kind": report.failure_kind,
+                "failed_phase": report.failed_phase,
+                "phase_durations": dict(report.phase_durations),
+                "notes": list(report.notes)})
 
     def _motion_failure(self, context, motion_id: int) -> str:
         """': <reason> (<notes>)' of the source's report of the failed

@@ -4,7 +4,10 @@ The backends are scripted fakes; the world (camera, grounding, motion
 status) is fixed input values, changed between forced updates.
 """
 
+import json
+import tempfile
 import unittest
+from pathlib import Path
 
 import numpy as np
 from pydrake.math import RigidTransform
@@ -20,6 +23,7 @@ from novaplan_drake.planner import (
 )
 from novaplan_drake.diff_ik_source import StepCommand
 from novaplan_drake.motion_source import MotionReport
+from novaplan_drake.run_recorder import RunRecorder
 from novaplan_drake.types import (
     Action,
     CameraIntrinsics,
@@ -41,7 +45,7 @@ def valid_motion(motion_id):
 
 
 class PlannerHarness(unittest.TestCase):
-    def make(self, vlm=None, video=None, **config):
+    def make(self, vlm=None, video=None, recorder=None, **config):
         self.vlm = vlm or FakeVlm()
         self.video = video or FakeVideo()
         self.dut = NovaPlanPlanner(
@@ -51,7 +55,8 @@ class PlannerHarness(unittest.TestCase):
                                     "settle_time": 0.5, **config}),
             oracle_plan=config.get("method") == "novaflow" and [
                 Action("put the red block on the blue block", "block_red",
-                       target="block_blue", relation="on")] or None)
+                       target="block_blue", relation="on")] or None,
+            recorder=recorder)
         self.context = self.dut.CreateDefaultContext()
         dut, context = self.dut, self.context
         dut.GetInputPort("rgb_image").FixValue(context, ImageRgba8U(8, 6))
@@ -154,6 +159,30 @@ class TestPhases(PlannerHarness):
             state = self.update()  # recovers, and grounds the new video
             self.assertEqual(state.recoveries, 1)
             self.assertEqual(state.last_verdict.reason, expected)
+
+    def test_each_executed_motion_is_recorded_with_the_source_s_notes(self):
+        """execution_<id>.json keeps how the source ended the motion and its
+        notes, for a motion that succeeds as for one that fails."""
+        run_dir = Path(tempfile.mkdtemp(prefix="planner_execution_"))
+        self.make(recorder=RunRecorder(run_dir))
+        self.dut.GetInputPort("motion_report").FixValue(
+            self.context, MotionReport(
+                motion_id=1, status=MotionStatus.DONE,
+                phase_durations={"track": 4.5},
+                notes=("the descent stalled at t=3.10 s; searched by touch "
+                       "1.5 s and went in 1.2 mm and 2.4 deg from where it "
+                       "stalled",)))
+        self.update()
+        state = self.run_step()
+        self.assertEqual(state.step, 1)
+        record = json.loads(
+            (run_dir / "step_000" / "execution_1.json").read_text())
+        self.assertEqual(record["status"], "done")
+        self.assertEqual(record["phase_durations"], {"track": 4.5})
+        self.assertIn("searched by touch", record["notes"][0])
+        # A report of another motion is not written as this one's.
+        self.assertEqual(sorted(p.name for p in run_dir.rglob(
+            "execution_*.json")), ["execution_1.json"])
 
     def test_stale_grounding_waits(self):
         """A grounded motion of an older reference is not executed."""
