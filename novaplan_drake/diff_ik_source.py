@@ -108,11 +108,19 @@ class DifferentialIkConfig:
     # When the measured TCP stands `search_stall_m` above the command
     # there (world z: it rests on something), the path's clock stops (the
     # release waits), the command presses `search_press_m` below the
-    # measured TCP and circles out on a spiral about where it stalled
-    # (`search_pitch_m` more radius a turn, at `search_speed` m/s) until
-    # the TCP is `search_entry_m` below where it stalled: in. The rest of
-    # the path keeps that offset. Past `search_max_radius_m` the search
-    # gives up and the path goes on as it was.
+    # measured TCP and the measured TCP circles out on a spiral about
+    # where it stalled (`search_pitch_m` more radius a turn, at
+    # `search_speed` m/s) until it is `search_entry_m` below where it
+    # stalled: in. The rest of the path keeps the command's offset. Past
+    # `search_max_radius_m` the search gives up, and the path goes on
+    # from the offset it had (a jump back to the path turned the TCP at
+    # 5.8 rad/s, past the safety filter's limit, and threw the peg).
+    # The spiral is the measured TCP's: pressed on a rim, the joint
+    # impedance pushes the TCP sideways (1.6 mm off the command on
+    # assembly seed 0, away from the hole, which the spiral about the
+    # command then never reached), so the command adds an integral of
+    # the measured TCP's lateral error (`search_lateral_gain` per second,
+    # at most `search_max_lateral_correction_m`).
     # While it circles, the command also turns back and forth about the
     # vertical through the TCP (`search_turn_rad` either way, a full swing
     # each `search_turn_period` s; the turn it went in at is kept too): no
@@ -125,10 +133,12 @@ class DifferentialIkConfig:
     search_press_m: float = 0.002
     search_pitch_m: float = 0.0005
     search_speed: float = 0.006
-    search_max_radius_m: float = 0.0025
+    search_max_radius_m: float = 0.003
     search_entry_m: float = 0.003
     search_turn_rad: float = math.radians(4.0)
     search_turn_period: float = 1.5
+    search_lateral_gain: float = 4.0
+    search_max_lateral_correction_m: float = 0.004
 
     def __post_init__(self):
         if not 0.0 < self.min_time_scale <= 1.0:
@@ -143,7 +153,9 @@ class DifferentialIkConfig:
                                  f"got {getattr(self, name)}")
         for name in ("search_stall_m", "search_press_m", "search_pitch_m",
                      "search_speed", "search_max_radius_m",
-                     "search_entry_m", "search_turn_period"):
+                     "search_entry_m", "search_turn_period",
+                     "search_lateral_gain",
+                     "search_max_lateral_correction_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
@@ -185,16 +197,24 @@ class TrackingState:
     time_behind: float = 0.0
     # The search by touch (DifferentialIkConfig.search_*): "" before it,
     # then "searching", "entered" or "given up"; where it stalled (the
-    # measured TCP's height, and the path's time), the spiral's angle, the
-    # offset and turn about the vertical the path keeps, the seconds the path's clock was held, and
+    # measured TCP's height and position, and the path's time), the
+    # spiral's angle, the lateral correction of the command, the command's
+    # offset from the path and its turn about the vertical (both kept
+    # after the search), the measured TCP's offset from where it stalled,
+    # the seconds the path's clock was held, and
     # how far it then skipped ahead (to where the path is as low as the
     # TCP that went in).
     search_phase: str = ""
     search_stall_z: float = 0.0
     search_stall_time: float = 0.0
+    search_stall_xy: np.ndarray = dc.field(
+        default_factory=lambda: np.zeros(2))
     search_angle: float = 0.0
+    search_correction: np.ndarray = dc.field(
+        default_factory=lambda: np.zeros(2))
     search_offset: np.ndarray = dc.field(default_factory=lambda: np.zeros(3))
     search_turn: float = 0.0
+    search_moved: np.ndarray = dc.field(default_factory=lambda: np.zeros(2))
     search_seconds: float = 0.0
     search_skipped: float = 0.0
 
@@ -212,7 +232,7 @@ def search_report(tracking: TrackingState) -> str:
     was made)."""
     if not tracking.search_phase:
         return ""
-    offset = 1000 * float(np.linalg.norm(tracking.search_offset[:2]))
+    offset = 1000 * float(np.linalg.norm(tracking.search_moved))
     if tracking.search_phase == "entered":
         return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
                 f"s; searched by touch {tracking.search_seconds:.1f} s and "
@@ -507,6 +527,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_angle = 0.0
         new.search_offset = np.zeros(3)
         new.search_turn = 0.0
+        new.search_correction = np.zeros(2)
+        new.search_moved = np.zeros(2)
         new.search_seconds = 0.0
         new.search_skipped = 0.0
         if trajectory.times.size == 0:
@@ -663,9 +685,9 @@ class DifferentialIkTrajectorySource(LeafSystem):
 
     def _path_pose(self, new: TrackingState, path_time: float):
         """The trajectory's pose at `path_time`, moved by the offset and
-        turned by the turn a search by touch went in at."""
+        turned by the turn a search by touch ended with."""
         X_WE = interpolate_pose(new.trajectory, path_time)
-        if new.search_phase != "entered":
+        if new.search_phase not in ("entered", "given up"):
             return X_WE
         return RigidTransform(
             RotationMatrix.MakeZRotation(new.search_turn) @ X_WE.rotation(),
@@ -685,15 +707,22 @@ class DifferentialIkTrajectorySource(LeafSystem):
             return None
         plant, context = self._plant, self._measured_context
         plant.SetPositions(context, q_measured)
-        z_measured = float(plant.CalcRelativeTransform(
-            context, plant.world_frame(), self._frame).translation()[2])
+        p_measured = plant.CalcRelativeTransform(
+            context, plant.world_frame(), self._frame).translation()
+        z_measured = float(p_measured[2])
         if not new.search_phase:
             if z_measured - X_WE_now.translation()[2] < config.search_stall_m:
                 return None
             new.search_phase = "searching"
             new.search_stall_z = z_measured
             new.search_stall_time = path_time
+            new.search_stall_xy = np.array(p_measured[:2])
             new.search_angle = 0.0
+            # The command's lead over the measured TCP, so that the first
+            # command is where the last one was.
+            new.search_correction = (X_WE_now.translation()[:2]
+                                     - p_measured[:2])
+        new.search_moved = p_measured[:2] - new.search_stall_xy
         if z_measured < new.search_stall_z - config.search_entry_m:
             # In: the path goes on from where it is as low as the TCP, the
             # search's offset kept.
@@ -702,21 +731,33 @@ class DifferentialIkTrajectorySource(LeafSystem):
                                  window[1], z_measured)
             new.search_skipped = resume - new.search_stall_time
             return None
-        offset = spiral_offset(new.search_angle, config.search_pitch_m)
-        if float(np.linalg.norm(offset)) > config.search_max_radius_m:
+        spiral = spiral_offset(new.search_angle, config.search_pitch_m)[:2]
+        if float(np.linalg.norm(spiral)) > config.search_max_radius_m:
             new.search_phase = "given up"
-            new.search_offset = offset
             return None
+        # Where the measured TCP should be, and the integral of how far it
+        # is from there (the command leads it by that much).
+        target = new.search_stall_xy + spiral
+        correction = new.search_correction + (
+            config.search_lateral_gain * config.period
+            * (target - p_measured[:2]))
+        norm = float(np.linalg.norm(correction))
+        limit = config.search_max_lateral_correction_m
+        new.search_correction = (correction if norm <= limit
+                                 else correction * (limit / norm))
         new.search_seconds += config.period
         new.search_angle = advance_spiral(
             new.search_angle, config.search_speed * config.period,
             config.search_pitch_m)
-        new.search_offset = spiral_offset(new.search_angle,
-                                          config.search_pitch_m)
         new.search_turn = config.search_turn_rad * math.sin(
             2.0 * math.pi * new.search_seconds / config.search_turn_period)
         X_stall = interpolate_pose(new.trajectory, new.search_stall_time)
-        p = X_stall.translation() + new.search_offset
+        p = np.array(X_stall.translation())
+        p[:2] = (new.search_stall_xy
+                 + spiral_offset(new.search_angle, config.search_pitch_m)[:2]
+                 + new.search_correction)
+        new.search_offset = np.append(p[:2] - X_stall.translation()[:2],
+                                      0.0)
         p[2] = min(z_measured, new.search_stall_z) - config.search_press_m
         # Turned about the vertical through the TCP (the held object's
         # axis, near enough), not about the world's origin.

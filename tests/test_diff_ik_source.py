@@ -370,11 +370,15 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
     setUp = TestDifferentialIkTrajectorySource.setUp
 
     def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400,
-                  hole_turn=None, capture_turn=np.radians(1.0)):
+                  hole_turn=None, capture_turn=np.radians(1.0),
+                  press_push=(0.0, 0.0)):
         """Runs the descent over the opening `hole_offset` (m) off the start
         and, where `hole_turn` (rad) is given, turned that far about the
         vertical: then it goes in only within `capture_turn` of that turn
-        too (a square peg over a square hole)."""
+        too (a square peg over a square hole). While the command presses
+        more than 1.75 mm into the rim, the measured TCP is pushed
+        `press_push` (m) sideways off the command (the joint impedance,
+        pressed, moved the TCP 1.6 mm on assembly seed 0)."""
         X_start = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
                                  self.X_WE0.translation())
         q_start = solve_pose_ik(self.model, X_start, self.q0)
@@ -392,22 +396,36 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         plant = self.model.plant
         plant_context = plant.CreateDefaultContext()
         inside, openings_while_searching = False, []
+        # The largest change of the commanded TCP pose over one step.
+        self.peak_step_translation = self.peak_step_rotation = 0.0
+        X_previous = None
         for _ in range(steps):
             q = self.dut.GetOutputPort("q_desired").Eval(self.context)
             X = self._tcp(q)
             p = X.translation()
+            if X_previous is not None and self._tracking().search_phase:
+                translation, rotation = pose_error(X_previous, X)
+                self.peak_step_translation = max(self.peak_step_translation,
+                                                 translation)
+                self.peak_step_rotation = max(self.peak_step_rotation,
+                                              rotation)
+            X_previous = X
+            # Where the TCP would be, resting on the rim.
+            push = (np.asarray(press_push) if rim_z - p[2] > 0.00175
+                    else np.zeros(2))
             inside = inside or (p[2] <= rim_z and np.linalg.norm(
-                p[:2] - hole_xy) <= self.capture and (
+                p[:2] + push - hole_xy) <= self.capture and (
                     hole_turn is None or abs(_turn_from(X_start, X)
                                              - hole_turn) <= capture_turn))
             if not inside and p[2] < rim_z:
-                # Resting on the rim: the measured TCP is lifted onto it.
+                # Resting on the rim: the measured TCP is lifted onto it
+                # (and pushed aside while pressed).
                 plant.SetPositions(plant_context, q)
                 J = plant.CalcJacobianTranslationalVelocity(
                     plant_context, JacobianWrtVariable.kQDot,
                     self.model.tcp_frame(), np.zeros(3), plant.world_frame(),
                     plant.world_frame())
-                q = q + np.linalg.pinv(J) @ np.array([0.0, 0.0,
+                q = q + np.linalg.pinv(J) @ np.array([push[0], push[1],
                                                       rim_z - p[2]])
             self._set_measured(q)
             self._step(1, follow=False)
@@ -450,9 +468,29 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         _, tracking, inside, _ = self._run_into([0.004, 0.0], steps=4000)
         self.assertFalse(inside)
         self.assertEqual(tracking.search_phase, "given up")
-        self.assertLessEqual(np.linalg.norm(tracking.search_offset),
-                             self.config.search_max_radius_m + 1e-4)
+        self.assertLessEqual(np.linalg.norm(tracking.search_moved),
+                             self.config.search_max_radius_m + 3e-4)
         self.assertIn("given up", search_report(tracking))
+        # The path went on from the search's last command: no step of the
+        # command after it jumped (the safety filter refuses 2.5 rad/s).
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertLess(self.peak_step_rotation / self.config.period, 2.5)
+        self.assertLess(self.peak_step_translation / self.config.period,
+                        0.1)
+
+    def test_the_measured_tcp_circles_even_when_pressing_pushes_it_aside(
+            self):
+        # The opening 1.5 mm from where it stalls, the press pushing the
+        # TCP 2 mm the other way: about the command, the TCP would circle
+        # 3.5 mm from the opening, beyond the spiral.
+        _, tracking, inside, _ = self._run_into(
+            [-0.0015, 0.0], press_push=(0.002, 0.0), steps=4000)
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertTrue(inside)
+        self.assertEqual(tracking.search_phase, "entered")
+        # The command leads the TCP by about the push.
+        self.assertGreater(np.linalg.norm(tracking.search_correction),
+                           0.001)
 
     def test_a_turned_opening_is_found_by_turning_and_the_turn_is_kept(self):
         X_start, tracking, inside, _ = self._run_into(
