@@ -122,12 +122,16 @@ class DifferentialIkConfig:
     # the measured TCP's lateral error (`search_lateral_gain` per second,
     # at most `search_max_lateral_correction_m`).
     # While it circles, the command also turns back and forth about the
-    # vertical through the TCP (`search_turn_rad` either way, a full swing
-    # each `search_turn_period` s; the turn it went in at is kept too): no
-    # shift mends a turn, and a 36 mm square peg with 0.75 mm a side goes
-    # in only within 2.4 degrees of its hole's sides when centred (0.8 at
-    # 0.5 mm off), where the fit brought it 2.0 degrees off and the rim
-    # turned it to 3.4 (assembly seed 2). 0 turns it not at all.
+    # vertical through the TCP (a full swing each `search_turn_period` s,
+    # a quarter of `search_turn_rad` either way at first, all of it after
+    # `search_turn_ramp_s`; the turn it went in at is kept too): no shift
+    # mends a turn, and a 36 mm square peg with 0.75 mm a side goes in
+    # only within 2.4 degrees of its hole's sides when centred (0.8 at
+    # 0.5 mm off), where the fit brought it 2.6 degrees off and the peg
+    # then turned 3 degrees in the fingers on the rim (assembly seed 2;
+    # 4 degrees either way never reached it). Small turns first: a peg
+    # nearly square to its hole goes in with little turning. 0 turns it
+    # not at all.
     search_enabled: bool = True
     search_stall_m: float = 0.0015
     search_press_m: float = 0.002
@@ -135,8 +139,9 @@ class DifferentialIkConfig:
     search_speed: float = 0.006
     search_max_radius_m: float = 0.003
     search_entry_m: float = 0.003
-    search_turn_rad: float = math.radians(4.0)
+    search_turn_rad: float = math.radians(8.0)
     search_turn_period: float = 1.5
+    search_turn_ramp_s: float = 3.0
     search_lateral_gain: float = 4.0
     search_max_lateral_correction_m: float = 0.004
 
@@ -154,6 +159,7 @@ class DifferentialIkConfig:
         for name in ("search_stall_m", "search_press_m", "search_pitch_m",
                      "search_speed", "search_max_radius_m",
                      "search_entry_m", "search_turn_period",
+                     "search_turn_ramp_s",
                      "search_lateral_gain",
                      "search_max_lateral_correction_m"):
             if not getattr(self, name) > 0:
@@ -257,6 +263,16 @@ def advance_spiral(angle: float, distance: float, pitch: float) -> float:
     centre, at least as fast as a circle of radius pitch / 2 pi)."""
     radius = max(pitch * angle / (2.0 * math.pi), pitch / (2.0 * math.pi))
     return angle + distance / radius
+
+
+def search_turn(seconds: float, config: "DifferentialIkConfig") -> float:
+    """The search's turn about the vertical (rad) after `seconds` of it: a
+    sine of period `search_turn_period` whose amplitude grows from a
+    quarter of `search_turn_rad` to all of it over `search_turn_ramp_s`."""
+    amplitude = config.search_turn_rad * min(
+        1.0, 0.25 + 0.75 * seconds / config.search_turn_ramp_s)
+    return amplitude * math.sin(2.0 * math.pi * seconds
+                                / config.search_turn_period)
 
 
 def resume_time(trajectory: PoseTrajectory, start: float, end: float,
@@ -749,8 +765,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_angle = advance_spiral(
             new.search_angle, config.search_speed * config.period,
             config.search_pitch_m)
-        new.search_turn = config.search_turn_rad * math.sin(
-            2.0 * math.pi * new.search_seconds / config.search_turn_period)
+        new.search_turn = search_turn(new.search_seconds, config)
         X_stall = interpolate_pose(new.trajectory, new.search_stall_time)
         p = np.array(X_stall.translation())
         p[:2] = (new.search_stall_xy

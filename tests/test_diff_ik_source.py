@@ -506,6 +506,18 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
                                np.degrees(tracking.search_turn), delta=0.3)
         self.assertLess(abs(X_final.rotation().matrix()[2, 2] + 1.0), 1e-3)
 
+    def test_the_turn_swings_small_first_then_wide(self):
+        from novaplan_drake.diff_ik_source import search_turn
+        config = self.config
+        first = [abs(search_turn(t, config)) for t in np.linspace(
+            0.0, config.search_turn_period / 2, 50)]
+        later = [abs(search_turn(t, config)) for t in np.linspace(
+            config.search_turn_ramp_s, config.search_turn_ramp_s
+            + config.search_turn_period, 200)]
+        self.assertLess(max(first), 0.5 * config.search_turn_rad)
+        self.assertAlmostEqual(max(later), config.search_turn_rad,
+                               delta=0.02 * config.search_turn_rad)
+
     def test_without_turning_a_turned_opening_is_not_found(self):
         self.setUp(DifferentialIkConfig(search_turn_rad=0.0))
         _, tracking, inside, _ = self._run_into(
