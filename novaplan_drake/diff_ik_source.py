@@ -207,9 +207,8 @@ class TrackingState:
     # spiral's angle, the lateral correction of the command, the command's
     # offset from the path and its turn about the vertical (both kept
     # after the search), the measured TCP's offset from where it stalled,
-    # the seconds the path's clock was held, and
-    # how far it then skipped ahead (to where the path is as low as the
-    # TCP that went in).
+    # the seconds the path's clock was held, and how far it then skipped
+    # ahead (to where the path is as low as the TCP that went in).
     search_phase: str = ""
     search_stall_z: float = 0.0
     search_stall_time: float = 0.0
