@@ -399,6 +399,13 @@ class FlowGroundingConfig:
     # hurt (stacking seed 0: 0 layers with it, 4 without; it preferred
     # wider grasps that slipped).
     carry_sweep_verbs: tuple = ("hang", "insert")
+    # The actions whose grasp must hold the object across its middle (the
+    # fingertips below the mid-height of its points, seen along the
+    # approach): the carry sweep's preference for grasps near a peg's top
+    # took one that held the 70 mm green peg by its top 22 mm, its middle
+    # 12 mm below the fingertips, and the peg swung out of the fingers in
+    # the carry (assembly seed 3). Not for a mug, held by its rim.
+    hold_across_middle_verbs: tuple = ("insert",)
     # Scene cloud voxel size, m.
     scene_voxel_m: float = 0.005
     # The set-down (set_down_correction): a path that ends with the
@@ -610,14 +617,15 @@ class FlowGroundingConfig:
         if not self.set_down_cell_m > 0:
             raise ValueError(f"FlowGroundingConfig.set_down_cell_m must be "
                              f"> 0, got {self.set_down_cell_m}")
-        verbs = self.carry_sweep_verbs
-        if isinstance(verbs, str) or not all(
-                isinstance(verb, str) and verb.strip() for verb in verbs):
-            # (A bare string would match its substrings: "hang" would
-            # sweep-check an "an" verb.)
-            raise ValueError(
-                f"FlowGroundingConfig.carry_sweep_verbs must be a sequence "
-                f"of verbs (non-empty strings), got {verbs!r}")
+        for name in ("carry_sweep_verbs", "hold_across_middle_verbs"):
+            verbs = getattr(self, name)
+            if isinstance(verbs, str) or not all(
+                    isinstance(verb, str) and verb.strip() for verb in verbs):
+                # (A bare string would match its substrings: "hang" would
+                # sweep-check an "an" verb.)
+                raise ValueError(
+                    f"FlowGroundingConfig.{name} must be a sequence of "
+                    f"verbs (non-empty strings), got {verbs!r}")
         if self.reanchor_window_px < 3 or self.reanchor_window_px % 2 == 0:
             raise ValueError(
                 f"FlowGroundingConfig.reanchor_window_px must be odd and "
@@ -2036,11 +2044,28 @@ def scene_less_object(object_points_W: np.ndarray,
     return scene_points_W[distance > config.object_exclusion_m]
 
 
+def check_hold_across_middle(X_WE: RigidTransform, object_points_W,
+                             config: FlowGroundingConfig) -> str:
+    """'' when the fingertips of a gripper at X_WE reach past the middle
+    of the object's points along its approach axis (the pads then hold
+    the object across its middle), else why."""
+    if object_points_W.shape[0] == 0:
+        return ""
+    z_E = X_WE.inverse().multiply(object_points_W.T)[2]
+    middle = 0.5 * (float(np.min(z_E)) + float(np.max(z_E)))
+    short = middle - config.fingertip_ahead_of_tcp_m
+    if short <= 0.0:
+        return ""
+    return (f"the fingertips end {1000 * short:.0f} mm short of the "
+            f"object's middle (held by its top, it may swing out)")
+
+
 def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                  X_WO_path, proposer, config: FlowGroundingConfig,
                  arm_model=None, seconds: dict | None = None,
                  carry_sweep: bool = True,
-                 face_axes_W=None) -> GraspChoice:
+                 face_axes_W=None,
+                 hold_across_middle: bool = False) -> GraspChoice:
     """The best grasp that works along the whole object path.
 
     The proposer's candidates (best first), each also tried turned half a
@@ -2053,7 +2078,9 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
     rest those that close level across faces (closes_across_faces, within
     `insert_grasp_alignment_deg`) come first. The first
     `max_grasp_candidates` are checked; only when none of them works are
-    the proposer's next ones, up to `max_grasp_candidates_fallback`.
+    the proposer's next ones, up to `max_grasp_candidates_fallback`. With
+    `hold_across_middle`, a grasp that holds the object only above its
+    middle is rejected (check_hold_across_middle).
     """
     X_WO0 = X_WO_path[0]
     first_round = config.max_grasp_candidates
@@ -2101,6 +2128,9 @@ def select_grasp(object_points_W: np.ndarray, scene_points_W: np.ndarray,
                 why = check_grasp_along_path(
                     X_OE, X_WO_path, width, pregrasp, obstacle_tree,
                     obstacles, support, config, arm_model=None)
+                if not why and hold_across_middle:
+                    why = check_hold_across_middle(X_WO0.multiply(X_OE),
+                                                   object_points_W, config)
                 if why:
                     rejections.append(f"grasp {index}: {why}")
                     continue
@@ -2993,7 +3023,9 @@ def _grasp_motion(reference, source, estimate, hand, masks, proposer,
         grasp_points_W, scene_points_W, X_WO_path, proposer, config,
         arm_model, result.seconds,
         carry_sweep=reference.action.verb in config.carry_sweep_verbs,
-        face_axes_W=face_axes_W)
+        face_axes_W=face_axes_W,
+        hold_across_middle=(reference.action.verb
+                            in config.hold_across_middle_verbs))
     _timed(result.seconds, "grasp", clock)
     quality["grasp"] = {
         "success": grasp.success, "reason": grasp.reason,

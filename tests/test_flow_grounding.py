@@ -25,7 +25,7 @@ from novaplan_drake.flow_grounding import (
     FlowGrounding, FlowGroundingConfig, GraspChoice, GroundingBackends,
     check_pose_sequence, count_points_in_gripper, grasp_carry_path,
     ground_reference_video, grounded_motion_from_relative_ee_transforms,
-    select_grasp,
+    check_hold_across_middle, select_grasp,
     grounded_motion_to_relative_ee_transforms, follow_hidden_carry,
     hand_depth_scale,
     motion_interval_from_tracks,
@@ -765,6 +765,46 @@ def test_the_next_grasps_are_checked_only_when_the_first_all_fail():
     assert not refused.success
     assert "(20 candidates; first: grasp 0: pose 0: approach axis 85 deg" \
         in refused.reason, refused.reason
+
+
+def test_an_insertion_s_grasp_holds_the_peg_across_its_middle():
+    """Assembly seed 3: the carry sweep's preference for grasps near a
+    peg's top took one that held the 70 mm green peg by its top 22 mm,
+    and it swung out of the fingers. For an insertion a grasp whose
+    fingertips end above the peg's middle is rejected; the deeper one is
+    taken. Without the check the top one (the proposer's best) is."""
+    peg_W = np.array([[0.5 + 0.018 * math.cos(a), 0.018 * math.sin(a), z]
+                      for a in np.linspace(0.0, 2 * math.pi, 24)
+                      for z in np.linspace(0.0, 0.07, 15)])
+    X_WO_path = [RigidTransform([0.5, 0.0, 0.035 + 0.08 * s])
+                 for s in np.linspace(0.0, 1.0, 6)]
+    # TCPs 1 mm and 25 mm below the top, approaching straight down (in the
+    # object's frame, whose origin is the peg's middle).
+    by_the_top = RigidTransform(TOP_DOWN, [0.0, 0.0, 0.034])
+    across = RigidTransform(TOP_DOWN, [0.0, 0.0, 0.010])
+
+    class Proposer:
+        def propose_grasps(self, object_points_W, scene_points_W, X_FO,
+                           max_grasps):
+            return [GraspCandidate(by_the_top, 0.9, opening=0.036),
+                    GraspCandidate(across, 0.8, opening=0.036)]
+
+    table_W = np.array([[x, y, 0.0] for x in np.linspace(0.3, 0.7, 21)
+                        for y in np.linspace(-0.2, 0.2, 21)])
+    config = FlowGroundingConfig()
+    held = select_grasp(peg_W, table_W, X_WO_path, Proposer(), config,
+                        carry_sweep=False, hold_across_middle=True)
+    assert held.success, held.reason
+    assert held.score == pytest.approx(0.8)
+    assert any("short of the object's middle" in r
+               for r in held.rejections), held.rejections
+    unchecked = select_grasp(peg_W, table_W, X_WO_path, Proposer(), config,
+                             carry_sweep=False)
+    assert unchecked.score == pytest.approx(0.9)
+    assert check_hold_across_middle(
+        X_WO_path[0].multiply(across), peg_W, config) == ""
+    with pytest.raises(ValueError, match="hold_across_middle_verbs"):
+        FlowGroundingConfig(hold_across_middle_verbs="insert")
 
 
 def test_a_first_pose_reached_only_loosely_is_rejected():
