@@ -424,26 +424,22 @@ class NovaPlanPlanner(LeafSystem):
         if state.phase == Phase.EXECUTE:
             status = MotionStatus(int(round(self._motion_status.Eval(
                 context)[0])))
-            if status in (MotionStatus.DONE, MotionStatus.FAILED) and (
-                    state.executed_motion_id == state.reference.id):
-                self._record_execution(state, context)
-            if status == MotionStatus.DONE and (
-                    state.executed_motion_id == state.reference.id):
+            if status not in (MotionStatus.DONE, MotionStatus.FAILED) or (
+                    state.executed_motion_id != state.reference.id):
+                return True
+            self._record_execution(state, context)
+            if status == MotionStatus.DONE:
                 state.step_command = StepCommand.HOLD
                 state.settle_until = now + config.settle_time
                 state.phase = Phase.SETTLE
                 return True
-            if status == MotionStatus.FAILED and (
-                    state.executed_motion_id == state.reference.id):
-                state.step_command = StepCommand.HOLD
-                reason = "the motion failed" + self._motion_failure(
-                    context, state.executed_motion_id)
-                self._log(state, now, reason)
-                state.last_verdict = Verdict(False, reason,
-                                             FailureMode.OTHER)
-                state.phase = Phase.RECOVER
-                return False
-            return True
+            state.step_command = StepCommand.HOLD
+            reason = "the motion failed" + self._motion_failure(
+                context, state.executed_motion_id)
+            self._log(state, now, reason)
+            state.last_verdict = Verdict(False, reason, FailureMode.OTHER)
+            state.phase = Phase.RECOVER
+            return False
         if state.phase == Phase.SETTLE:
             if now + 1e-9 < state.settle_until:
                 return True
