@@ -451,14 +451,20 @@ class NovaPlanPlanner(LeafSystem):
             return self._recover(state, context, now)
         return True
 
+    def _motion_report_of(self, context, motion_id: int):
+        """The source's report of motion `motion_id`, or None without a
+        connected report of that motion."""
+        if not self._motion_report.HasValue(context):
+            return None
+        report = self._motion_report.Eval(context)
+        return report if report.motion_id == motion_id else None
+
     def _record_execution(self, state, context):
         """execution_<motion id>.json in the step's folder: how the source
         ended the motion and its notes (a search by touch, a back-off),
         for a run's reader; kept for motions that succeed too."""
-        if not self._motion_report.HasValue(context):
-            return
-        report = self._motion_report.Eval(context)
-        if report.motion_id != state.executed_motion_id:
+        report = self._motion_report_of(context, state.executed_motion_id)
+        if report is None:
             return
         self._recorder.write_json(
             state.step, f"execution_{report.motion_id}.json", {
@@ -473,10 +479,8 @@ class NovaPlanPlanner(LeafSystem):
     def _motion_failure(self, context, motion_id: int) -> str:
         """': <reason> (<notes>)' of the source's report of the failed
         motion, or '' without a connected report of that motion."""
-        if not self._motion_report.HasValue(context):
-            return ""
-        report = self._motion_report.Eval(context)
-        if report.motion_id != motion_id or not report.reason:
+        report = self._motion_report_of(context, motion_id)
+        if report is None or not report.reason:
             return ""
         notes = "; ".join(report.notes)
         return f": {report.reason}" + (f" ({notes})" if notes else "")
