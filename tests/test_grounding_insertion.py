@@ -13,6 +13,7 @@ and the smoothed cloud the footprint is outlined from.
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
@@ -20,6 +21,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from novaplan_drake.flow_grounding import FlowGroundingConfig
 from novaplan_drake.grounding.insertion import (
     Footprint, across_faces, closes_across_faces, face_axes, fit_footprint,
+    hexagon_flat_normals,
     footprint_of, insertion_fit, insertion_path, rim_crossings, top_band)
 
 HALF = 0.0254
@@ -391,9 +393,44 @@ def test_the_smoothed_object_cloud_has_under_half_the_noise():
     assert np.all(np.abs(points[:, 0] - 0.5) < 0.8 * 21 / 300.0)
 
 
+def _angle_to_nearest_deg(axis, directions_deg, symmetry_deg):
+    """Degrees from `axis` (either way) to the nearest of `directions_deg`
+    repeated every `symmetry_deg`."""
+    a = math.degrees(math.atan2(axis[1], axis[0]))
+    return min(abs(((a - d - symmetry_deg * k + 90.0) % 180.0) - 90.0)
+               for d in directions_deg
+               for k in range(int(round(180.0 / symmetry_deg))))
+
+
+def _seen_top(sides, inradius, turn_deg, seed, spacing=0.0023,
+              noise=0.0004, corner_cut=0.001):
+    """A filled regular polygon's top as a camera sees it (a 2.3 mm pixel
+    lattice at a random turn and offset, 0.4 mm noise, its corners
+    rounded off by `corner_cut`); sides 0: a disc of that radius. Its
+    flats' normals lie at turn_deg + k 360/sides."""
+    rng = np.random.default_rng(seed)
+    grid = np.arange(-0.03, 0.03, spacing)
+    points = (np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
+              + rng.uniform(0.0, spacing, 2))
+    points = points @ RotationMatrix.MakeZRotation(
+        rng.uniform(0.0, math.pi)).matrix()[:2, :2].T
+    radius = np.linalg.norm(points, axis=1)
+    if sides == 0:
+        keep = radius <= inradius
+    else:
+        normals = np.radians(np.arange(sides) * 360.0 / sides + turn_deg)
+        normals = np.stack([np.cos(normals), np.sin(normals)], axis=1)
+        keep = (np.all(points @ normals.T <= inradius, axis=1)
+                & (radius <= inradius / math.cos(math.pi / sides)
+                   - corner_cut))
+    points = points[keep] + rng.normal(0.0, noise, (int(keep.sum()), 2))
+    return np.column_stack([points + [0.5, 0.1],
+                            np.full(len(points), 0.07)])
+
+
 def test_a_hexagon_is_closed_across_its_flats():
-    # A regular hexagon 37 mm across the flats, flats normal to +-30, 90
-    # and 150 degrees... turned so one pair of flats faces along x.
+    # A regular hexagon's outline, 37 mm across the flats, one pair of
+    # flats facing along x: the normals of all three pairs.
     flats = 0.0185
     angles = np.radians(np.arange(6) * 60.0 + 30.0)
     corners = np.stack([np.cos(angles), np.sin(angles)], axis=1) * (
@@ -403,6 +440,40 @@ def test_a_hexagon_is_closed_across_its_flats():
     points = np.column_stack([edge + [0.5, 0.1], np.full(len(edge), 0.07)])
     centre, axes = face_axes(points)
     assert centre == pytest.approx([0.5, 0.1], abs=0.0005)
-    assert axes.shape == (1, 2)
-    # Across a pair of flats: along x (the flats at +-x here).
-    assert abs(axes[0] @ [1.0, 0.0]) == pytest.approx(1.0, abs=1e-3)
+    assert axes.shape == (3, 2)
+    for axis in axes:
+        assert _angle_to_nearest_deg(axis, [0.0], 60.0) < 0.5
+    assert max(abs(axes @ [1.0, 0.0])) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_a_seen_hexagon_is_not_closed_across_its_corners():
+    # Seen from the camera, the corners rounded off by the pixels: the
+    # smallest rectangle around this top is 36.3 by 38.1 mm, within 5%,
+    # and its two axes include one 27 degrees off every flat's normal
+    # (across the corners). The hexagon's flats are read from its widths.
+    points = _seen_top(6, 0.0185, 13.0, seed=2)
+    xy = np.float32(points[:, :2])
+    (_, _), (w, h), angle = cv2.minAreaRect(xy)
+    rectangle_axes = [[math.cos(math.radians(angle)),
+                       math.sin(math.radians(angle))],
+                      [-math.sin(math.radians(angle)),
+                       math.cos(math.radians(angle))]]
+    assert max(w, h) <= 1.05 * min(w, h)
+    assert max(_angle_to_nearest_deg(a, [13.0], 60.0)
+               for a in rectangle_axes) > 20.0
+    _, axes = face_axes(points)
+    assert axes.shape == (3, 2)
+    for axis in axes:
+        assert _angle_to_nearest_deg(axis, [13.0], 60.0) < 3.0
+
+
+@pytest.mark.parametrize("sides, inradius", [(4, 0.018), (4, 0.0127),
+                                             (0, 0.0198)])
+def test_square_and_round_tops_are_not_read_as_hexagons(sides, inradius):
+    for seed in range(6):
+        for turn in (0.0, 13.0, 31.0, 44.0):
+            for noise in (0.0004, 0.001):
+                points = _seen_top(sides, inradius, turn, seed, noise=noise)
+                assert hexagon_flat_normals(points) is None, (seed, turn)
+                # The smallest rectangle's axes, as before.
+                assert face_axes(points)[1].shape[0] <= 2

@@ -249,23 +249,75 @@ def insertion_path(X_WO0: RigidTransform, object_centre_W: np.ndarray,
     return poses, np.array(times)
 
 
+def hexagon_flat_normals(top_points_W: np.ndarray,
+                         min_harmonic: float = 0.02,
+                         quantile: float = 99.5):
+    """The unit horizontal normals (3, 2) of a hexagonal top's three pairs
+    of flats, or None where the top, seen from above, is not a hexagon.
+
+    The top's width across each direction (between the `quantile`
+    percentiles of the points' spread, each degree) repeats every 60
+    degrees on a hexagon, narrowest across its flats; its Fourier
+    harmonics over the half turn say which shape it is: a hexagon's third
+    (period 60 degrees) stands above the first (an elongated top) and the
+    second (a square's, period 90: a square's third is nil, a round
+    top's are all noise) and above `min_harmonic` of the mean width, and
+    its phase puts the flats. Observed green peg tops (37 mm across the
+    flats, 212-218 points, assembly seeds 0 and 4) read 0.032 and 0.040,
+    their second harmonics 0.014 and 0.030; round tops read 0.009 and
+    0.006, square ones 0.002. The phase uses every direction's width, so
+    it is within about 2 degrees of the flats where the smallest
+    rectangle's sides were 7-9 off."""
+    xy = np.asarray(top_points_W, dtype=np.float64)[:, :2]
+    if xy.shape[0] < 6:
+        return None
+    angles = np.radians(np.arange(0.0, 180.0, 1.0))
+    along = xy @ np.stack([np.cos(angles), np.sin(angles)], axis=1).T
+    width = (np.percentile(along, quantile, axis=0)
+             - np.percentile(along, 100.0 - quantile, axis=0))
+    mean_width = float(np.mean(width))
+    if mean_width <= 0.0:
+        return None
+    # width ~ mean + sum_k 2|c_k| cos(2k angle + arg c_k).
+    harmonics = {k: np.mean(width * np.exp(-2j * k * angles))
+                 for k in (1, 2, 3)}
+    amplitude = {k: 2.0 * abs(c) for k, c in harmonics.items()}
+    if not (amplitude[3] > max(amplitude[1], amplitude[2])
+            and amplitude[3] > min_harmonic * mean_width):
+        return None
+    # Narrowest where the third harmonic's cosine is -1.
+    flat = (math.pi - float(np.angle(harmonics[3]))) / 6.0
+    normals = flat + np.radians([0.0, 60.0, 120.0])
+    return np.stack([np.cos(normals), np.sin(normals)], axis=1)
+
+
 def face_axes(top_points_W: np.ndarray, elongation: float = 0.05):
     """(centre (2,), axes (K, 2)): the centre of the smallest rectangle
     around the object's top seen from above, and the unit horizontal axes
     to close along: both of its axes (a block's or a square peg's face
     normals; for a round peg any two), or where one side is longer by
-    more than `elongation`, only the axis across the narrow way. A
-    hexagon's rectangle is 37 mm across its flats and 43 mm across its
-    corners: pads closing across the corners turn it in the hand."""
+    more than `elongation`, only the axis across the narrow way; for a
+    hexagonal top, the normals of its three pairs of flats
+    (`hexagon_flat_normals`). A hexagon is 37 mm across its flats and 43
+    across its corners, and its smallest rectangle has nearly the same
+    area at every turn: seen from the camera, with its corners rounded
+    off by the pixels, the rectangle was 37 by 38.7 mm, within
+    `elongation`, and gave both of its axes, one of them across the
+    corners; the pads closed there (assembly seed 4), held edges, and the
+    pressed peg slid 16 mm up between them."""
     xy = np.ascontiguousarray(top_points_W[:, :2], dtype=np.float32)
     (cx, cy), (w, h), angle = cv2.minAreaRect(xy)
+    centre = np.array([cx, cy], dtype=np.float64)
+    flats = hexagon_flat_normals(top_points_W)
+    if flats is not None:
+        return centre, flats
     a = math.radians(angle)
     # OpenCV's w is the extent along (cos a, sin a), h across it.
     axes = np.array([[math.cos(a), math.sin(a)],
                      [-math.sin(a), math.cos(a)]])
     if max(w, h) > (1.0 + elongation) * min(w, h):
         axes = axes[[0 if w < h else 1]]
-    return np.array([cx, cy], dtype=np.float64), axes
+    return centre, axes
 
 
 def closes_across_faces(R_WE: np.ndarray, axes: np.ndarray,
