@@ -132,6 +132,15 @@ class DifferentialIkConfig:
     # 4 degrees either way never reached it). Small turns first: a peg
     # nearly square to its hole goes in with little turning. 0 turns it
     # not at all.
+    # In is a fall: the TCP goes `search_entry_m` down within
+    # `search_entry_time_s` (a square peg fell 6 mm in 0.1 s into its
+    # hole, assembly seed 2). Pressed on a rim, a held object can slide
+    # up between the pads instead, and the TCP sinks slowly (a hexagonal
+    # peg 16 mm over 3 s, 3 mm in about 0.3 s, and the sinking read as
+    # in; the path let go and the peg fell over, assembly seed 4): a slow
+    # sink moves where the search stalled down with it, and past
+    # `search_max_slide_m` of it the motion fails (the object is no
+    # longer where the grasp put it).
     search_enabled: bool = True
     search_stall_m: float = 0.0015
     search_press_m: float = 0.002
@@ -144,6 +153,8 @@ class DifferentialIkConfig:
     search_turn_ramp_s: float = 3.0
     search_lateral_gain: float = 4.0
     search_max_lateral_correction_m: float = 0.004
+    search_entry_time_s: float = 0.15
+    search_max_slide_m: float = 0.006
 
     def __post_init__(self):
         if not 0.0 < self.min_time_scale <= 1.0:
@@ -161,7 +172,8 @@ class DifferentialIkConfig:
                      "search_entry_m", "search_turn_period",
                      "search_turn_ramp_s",
                      "search_lateral_gain",
-                     "search_max_lateral_correction_m"):
+                     "search_max_lateral_correction_m",
+                     "search_entry_time_s", "search_max_slide_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
@@ -208,7 +220,9 @@ class TrackingState:
     # offset from the path and its turn about the vertical (both kept
     # after the search), the measured TCP's offset from where it stalled,
     # the seconds the path's clock was held, and how far it then skipped
-    # ahead (to where the path is as low as the TCP that went in).
+    # ahead (to where the path is as low as the TCP that went in); the
+    # measured TCP's recent heights (the last search_entry_time_s) and
+    # how far it sank slowly (a slide in the fingers).
     search_phase: str = ""
     search_stall_z: float = 0.0
     search_stall_time: float = 0.0
@@ -222,6 +236,8 @@ class TrackingState:
     search_moved: np.ndarray = dc.field(default_factory=lambda: np.zeros(2))
     search_seconds: float = 0.0
     search_skipped: float = 0.0
+    search_recent_z: tuple = ()
+    search_slid: float = 0.0
 
 
 def path_clock(tracking: TrackingState, elapsed: float) -> float:
@@ -238,15 +254,17 @@ def search_report(tracking: TrackingState) -> str:
     if not tracking.search_phase:
         return ""
     offset = 1000 * float(np.linalg.norm(tracking.search_moved))
+    slid = (f"; the TCP sank {1000 * tracking.search_slid:.1f} mm slowly "
+            f"(a slide in the fingers)" if tracking.search_slid > 0 else "")
     if tracking.search_phase == "entered":
         return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
                 f"s; searched by touch {tracking.search_seconds:.1f} s and "
                 f"went in {offset:.1f} mm and "
                 f"{math.degrees(tracking.search_turn):.1f} deg from where it "
-                f"stalled")
+                f"stalled{slid}")
     return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
             f"s; searched by touch {tracking.search_seconds:.1f} s out to "
-            f"{offset:.1f} mm ({tracking.search_phase})")
+            f"{offset:.1f} mm ({tracking.search_phase}){slid}")
 
 
 def spiral_offset(angle: float, pitch: float) -> np.ndarray:
@@ -546,6 +564,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_moved = np.zeros(2)
         new.search_seconds = 0.0
         new.search_skipped = 0.0
+        new.search_recent_z = ()
+        new.search_slid = 0.0
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -615,6 +635,8 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # (The search may hold or skip the clock: read it again after.)
         X_WE_search = self._search_target(new, q_measured, X_WE_now,
                                           path_clock(new, elapsed))
+        if new.status == MotionStatus.FAILED:
+            return
         path_time = path_clock(new, elapsed)
         new.path_time = path_time
         scale = 1.0
@@ -738,14 +760,34 @@ class DifferentialIkTrajectorySource(LeafSystem):
             new.search_correction = (X_WE_now.translation()[:2]
                                      - p_measured[:2])
         new.search_moved = p_measured[:2] - new.search_stall_xy
+        # The heights over the last search_entry_time_s, this one last.
+        keep = max(1, int(round(config.search_entry_time_s
+                                / config.period)))
+        new.search_recent_z = (new.search_recent_z + (z_measured,))[
+            -(keep + 1):]
+        fell = max(new.search_recent_z) - z_measured
         if z_measured < new.search_stall_z - config.search_entry_m:
-            # In: the path goes on from where it is as low as the TCP, the
-            # search's offset kept.
-            new.search_phase = "entered"
-            resume = resume_time(new.trajectory, new.search_stall_time,
-                                 window[1], z_measured)
-            new.search_skipped = resume - new.search_stall_time
-            return None
+            if fell >= config.search_entry_m:
+                # In: the path goes on from where it is as low as the TCP,
+                # the search's offset kept.
+                new.search_phase = "entered"
+                resume = resume_time(new.trajectory, new.search_stall_time,
+                                     window[1], z_measured)
+                new.search_skipped = resume - new.search_stall_time
+                return None
+            if fell < 0.5 * config.search_entry_m:
+                # Sinking slowly, not falling: the object slides in the
+                # fingers. Where it stalled moves down with the TCP.
+                new.search_slid += new.search_stall_z - z_measured
+                new.search_stall_z = z_measured
+                if new.search_slid > config.search_max_slide_m:
+                    self._fail(new, (
+                        f"the held object slid in the fingers, pressed on "
+                        f"the opening's rim (a fall in goes "
+                        f"{1000 * config.search_entry_m:.0f} mm in "
+                        f"{config.search_entry_time_s:.2f} s): "
+                        f"{search_report(new)}"))
+                    return None
         spiral = spiral_offset(new.search_angle, config.search_pitch_m)[:2]
         if float(np.linalg.norm(spiral)) > config.search_max_radius_m:
             new.search_phase = "given up"

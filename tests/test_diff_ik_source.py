@@ -71,7 +71,9 @@ class TestPureFunctions(unittest.TestCase):
         for name, value in (("search_speed", 0.0), ("search_pitch_m", -0.001),
                             ("search_turn_period", 0.0),
                             ("search_turn_rad", -0.01),
-                            ("search_turn_rad", 1.0)):
+                            ("search_turn_rad", 1.0),
+                            ("search_entry_time_s", 0.0),
+                            ("search_max_slide_m", -0.001)):
             with self.assertRaisesRegex(ValueError, name):
                 DifferentialIkConfig(**{name: value})
 
@@ -371,14 +373,17 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
 
     def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400,
                   hole_turn=None, capture_turn=np.radians(1.0),
-                  press_push=(0.0, 0.0)):
+                  press_push=(0.0, 0.0), slide_speed=0.0):
         """Runs the descent over the opening `hole_offset` (m) off the start
         and, where `hole_turn` (rad) is given, turned that far about the
         vertical: then it goes in only within `capture_turn` of that turn
         too (a square peg over a square hole). While the command presses
         more than 1.75 mm into the rim, the measured TCP is pushed
         `press_push` (m) sideways off the command (the joint impedance,
-        pressed, moved the TCP 1.6 mm on assembly seed 0)."""
+        pressed, moved the TCP 1.6 mm on assembly seed 0). While it presses
+        so, the rim sinks `slide_speed` (m/s) under the TCP: the held object
+        slides up between the pads (a hexagonal peg 16 mm over 3 s,
+        assembly seed 4)."""
         X_start = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
                                  self.X_WE0.translation())
         q_start = solve_pose_ik(self.model, X_start, self.q0)
@@ -411,8 +416,10 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
                                               rotation)
             X_previous = X
             # Where the TCP would be, resting on the rim.
-            push = (np.asarray(press_push) if rim_z - p[2] > 0.00175
-                    else np.zeros(2))
+            pressed = rim_z - p[2] > 0.00175
+            push = np.asarray(press_push) if pressed else np.zeros(2)
+            if pressed and not inside:
+                rim_z -= slide_speed * self.config.period
             inside = inside or (p[2] <= rim_z and np.linalg.norm(
                 p[:2] + push - hole_xy) <= self.capture and (
                     hole_turn is None or abs(_turn_from(X_start, X)
@@ -477,6 +484,37 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         self.assertLess(self.peak_step_rotation / self.config.period, 2.5)
         self.assertLess(self.peak_step_translation / self.config.period,
                         0.1)
+
+    def test_a_slide_in_the_fingers_is_not_read_as_in(self):
+        from novaplan_drake.diff_ik_source import search_report
+        # No opening within the spiral; the rim sinks 5 mm/s while pressed
+        # (3 mm in 0.6 s: a slide, not a fall).
+        _, tracking, inside, _ = self._run_into([0.004, 0.0],
+                                                slide_speed=0.005,
+                                                steps=4000)
+        self.assertFalse(inside)
+        self.assertNotEqual(tracking.search_phase, "entered")
+        self.assertEqual(tracking.status, MotionStatus.FAILED)
+        self.assertIn("slid in the fingers", tracking.reason)
+        self.assertGreater(tracking.search_slid,
+                           self.config.search_max_slide_m)
+        self.assertIn("sank", search_report(tracking))
+
+    def test_an_opening_found_while_sliding_is_still_entered(self):
+        # The opening 1.5 mm off; the rim sinks 4 mm/s while pressed: the
+        # stall moves down with it, and the fall into the opening reads as
+        # in.
+        X_start, tracking, inside, _ = self._run_into(
+            [0.0015, 0.0], slide_speed=0.004, steps=4000)
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertTrue(inside)
+        self.assertEqual(tracking.search_phase, "entered")
+        self.assertGreater(tracking.search_slid, 0.0)
+        self.assertLess(tracking.search_slid,
+                        self.config.search_max_slide_m)
+        p_final = self._tcp(tracking.q).translation()
+        self.assertAlmostEqual(p_final[2], X_start.translation()[2] - 0.03,
+                               delta=1e-3)
 
     def test_the_measured_tcp_circles_even_when_pressing_pushes_it_aside(
             self):
