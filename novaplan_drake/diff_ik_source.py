@@ -141,6 +141,14 @@ class DifferentialIkConfig:
     # sink moves where the search stalled down with it, and past
     # `search_max_slide_m` of it the motion fails (the object is no
     # longer where the grasp put it).
+    # A quick drop of `search_catch_m` is the object caught in the
+    # opening's mouth (its chamfer): the spiral and the turn stop there
+    # and the press goes on for `search_catch_hold_s`, then the spiral
+    # goes on from there. A hexagonal peg dropped 1.2 mm 1.3 mm off its
+    # hole, turned 1 degree from its flats; the circling went on and
+    # dragged the pads 4 mm across the caught peg, which tilted, slid 8
+    # mm up between them fast enough to read as in, and fell over when
+    # let go (assembly seed 1).
     search_enabled: bool = True
     search_stall_m: float = 0.0015
     search_press_m: float = 0.002
@@ -155,6 +163,8 @@ class DifferentialIkConfig:
     search_max_lateral_correction_m: float = 0.004
     search_entry_time_s: float = 0.15
     search_max_slide_m: float = 0.006
+    search_catch_m: float = 0.001
+    search_catch_hold_s: float = 0.6
 
     def __post_init__(self):
         if not 0.0 < self.min_time_scale <= 1.0:
@@ -173,10 +183,16 @@ class DifferentialIkConfig:
                      "search_turn_ramp_s",
                      "search_lateral_gain",
                      "search_max_lateral_correction_m",
-                     "search_entry_time_s", "search_max_slide_m"):
+                     "search_entry_time_s", "search_max_slide_m",
+                     "search_catch_m", "search_catch_hold_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be > 0, "
                                  f"got {getattr(self, name)}")
+        if not self.search_catch_m < self.search_entry_m:
+            raise ValueError(f"DifferentialIkConfig.search_catch_m must be "
+                             f"below search_entry_m "
+                             f"({self.search_entry_m}), got "
+                             f"{self.search_catch_m}")
         if not 0.0 <= self.search_turn_rad <= math.pi / 4:
             raise ValueError(f"DifferentialIkConfig.search_turn_rad must be "
                              f"in [0, pi/4], got {self.search_turn_rad}")
@@ -222,7 +238,10 @@ class TrackingState:
     # the seconds the path's clock was held, and how far it then skipped
     # ahead (to where the path is as low as the TCP that went in); the
     # measured TCP's recent heights (the last search_entry_time_s) and
-    # how far it sank slowly (a slide in the fingers).
+    # how far it sank slowly (a slide in the fingers); the seconds the
+    # turn has swung (it holds while caught); when (in search seconds,
+    # -1: not now) and where the object was last caught in the mouth, and
+    # how often.
     search_phase: str = ""
     search_stall_z: float = 0.0
     search_stall_time: float = 0.0
@@ -238,6 +257,11 @@ class TrackingState:
     search_skipped: float = 0.0
     search_recent_z: tuple = ()
     search_slid: float = 0.0
+    search_turn_seconds: float = 0.0
+    search_caught_at: float = -1.0
+    search_caught_xy: np.ndarray = dc.field(
+        default_factory=lambda: np.zeros(2))
+    search_catches: int = 0
 
 
 def path_clock(tracking: TrackingState, elapsed: float) -> float:
@@ -256,6 +280,9 @@ def search_report(tracking: TrackingState) -> str:
     offset = 1000 * float(np.linalg.norm(tracking.search_moved))
     slid = (f"; the TCP sank {1000 * tracking.search_slid:.1f} mm slowly "
             f"(a slide in the fingers)" if tracking.search_slid > 0 else "")
+    if tracking.search_catches:
+        slid += (f"; caught in the mouth {tracking.search_catches} "
+                 f"time{'s' if tracking.search_catches > 1 else ''}")
     if tracking.search_phase == "entered":
         return (f"the descent stalled at t={tracking.search_stall_time:.2f} "
                 f"s; searched by touch {tracking.search_seconds:.1f} s and "
@@ -566,6 +593,10 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_skipped = 0.0
         new.search_recent_z = ()
         new.search_slid = 0.0
+        new.search_turn_seconds = 0.0
+        new.search_caught_at = -1.0
+        new.search_caught_xy = np.zeros(2)
+        new.search_catches = 0
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -788,13 +819,16 @@ class DifferentialIkTrajectorySource(LeafSystem):
                         f"{config.search_entry_time_s:.2f} s): "
                         f"{search_report(new)}"))
                     return None
+        caught = self._caught_in_the_mouth(new, z_measured, fell,
+                                           p_measured[:2])
         spiral = spiral_offset(new.search_angle, config.search_pitch_m)[:2]
         if float(np.linalg.norm(spiral)) > config.search_max_radius_m:
             new.search_phase = "given up"
             return None
         # Where the measured TCP should be, and the integral of how far it
         # is from there (the command leads it by that much).
-        target = new.search_stall_xy + spiral
+        target = (new.search_caught_xy if caught
+                  else new.search_stall_xy + spiral)
         correction = new.search_correction + (
             config.search_lateral_gain * config.period
             * (target - p_measured[:2]))
@@ -803,15 +837,17 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_correction = (correction if norm <= limit
                                  else correction * (limit / norm))
         new.search_seconds += config.period
-        new.search_angle = advance_spiral(
-            new.search_angle, config.search_speed * config.period,
-            config.search_pitch_m)
-        new.search_turn = search_turn(new.search_seconds, config)
+        if not caught:
+            new.search_angle = advance_spiral(
+                new.search_angle, config.search_speed * config.period,
+                config.search_pitch_m)
+            new.search_turn_seconds += config.period
+            new.search_turn = search_turn(new.search_turn_seconds, config)
         X_stall = interpolate_pose(new.trajectory, new.search_stall_time)
         p = np.array(X_stall.translation())
-        p[:2] = (new.search_stall_xy
+        p[:2] = (new.search_caught_xy if caught else new.search_stall_xy
                  + spiral_offset(new.search_angle, config.search_pitch_m)[:2]
-                 + new.search_correction)
+                 ) + new.search_correction
         new.search_offset = np.append(p[:2] - X_stall.translation()[:2],
                                       0.0)
         p[2] = min(z_measured, new.search_stall_z) - config.search_press_m
@@ -819,6 +855,29 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # axis, near enough), not about the world's origin.
         return RigidTransform(RotationMatrix.MakeZRotation(
             new.search_turn) @ X_stall.rotation(), p)
+
+    def _caught_in_the_mouth(self, new: TrackingState, z_measured: float,
+                             fell: float, xy_measured) -> bool:
+        """Whether the search holds still, pressing, where the object was
+        caught in the opening's mouth (DifferentialIkConfig.search_catch_m,
+        search_catch_hold_s). A hold that ends without the fall in makes
+        the catch's height the stall's, so that only a further drop
+        catches again."""
+        config = self._config
+        if new.search_caught_at >= 0.0:
+            if (new.search_seconds - new.search_caught_at
+                    < config.search_catch_hold_s):
+                return True
+            new.search_caught_at = -1.0
+            new.search_stall_z = min(new.search_stall_z, z_measured)
+            return False
+        if (z_measured < new.search_stall_z - config.search_catch_m
+                and fell >= config.search_catch_m):
+            new.search_caught_at = new.search_seconds
+            new.search_caught_xy = np.array(xy_measured)
+            new.search_catches += 1
+            return True
+        return False
 
     # ----- outputs -----
 

@@ -73,7 +73,10 @@ class TestPureFunctions(unittest.TestCase):
                             ("search_turn_rad", -0.01),
                             ("search_turn_rad", 1.0),
                             ("search_entry_time_s", 0.0),
-                            ("search_max_slide_m", -0.001)):
+                            ("search_max_slide_m", -0.001),
+                            ("search_catch_m", 0.0),
+                            ("search_catch_m", 0.004),
+                            ("search_catch_hold_s", 0.0)):
             with self.assertRaisesRegex(ValueError, name):
                 DifferentialIkConfig(**{name: value})
 
@@ -373,7 +376,8 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
 
     def _run_into(self, hole_offset, search_window=(0.0, 2.0), steps=2400,
                   hole_turn=None, capture_turn=np.radians(1.0),
-                  press_push=(0.0, 0.0), slide_speed=0.0):
+                  press_push=(0.0, 0.0), slide_speed=0.0,
+                  mouth_radius=0.0, mouth_drop=0.0012, mouth_dwell=0.45):
         """Runs the descent over the opening `hole_offset` (m) off the start
         and, where `hole_turn` (rad) is given, turned that far about the
         vertical: then it goes in only within `capture_turn` of that turn
@@ -383,7 +387,10 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         pressed, moved the TCP 1.6 mm on assembly seed 0). While it presses
         so, the rim sinks `slide_speed` (m/s) under the TCP: the held object
         slides up between the pads (a hexagonal peg 16 mm over 3 s,
-        assembly seed 4)."""
+        assembly seed 4). Within `mouth_radius` of the opening's axis the
+        rim is `mouth_drop` lower (its chamfer, where the object is
+        caught), and pressed there for `mouth_dwell` s on end the object
+        goes in."""
         X_start = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
                                  self.X_WE0.translation())
         q_start = solve_pose_ik(self.model, X_start, self.q0)
@@ -401,6 +408,7 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         plant = self.model.plant
         plant_context = plant.CreateDefaultContext()
         inside, openings_while_searching = False, []
+        in_mouth_for = 0.0
         # The largest change of the commanded TCP pose over one step.
         self.peak_step_translation = self.peak_step_rotation = 0.0
         X_previous = None
@@ -424,7 +432,13 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
                 p[:2] + push - hole_xy) <= self.capture and (
                     hole_turn is None or abs(_turn_from(X_start, X)
                                              - hole_turn) <= capture_turn))
-            if not inside and p[2] < rim_z:
+            in_mouth = not inside and np.linalg.norm(
+                p[:2] + push - hole_xy) <= mouth_radius
+            in_mouth_for = (in_mouth_for + self.config.period
+                            if in_mouth and pressed else 0.0)
+            inside = inside or in_mouth_for >= mouth_dwell
+            rest_z = rim_z - (mouth_drop if in_mouth else 0.0)
+            if not inside and p[2] < rest_z:
                 # Resting on the rim: the measured TCP is lifted onto it
                 # (and pushed aside while pressed).
                 plant.SetPositions(plant_context, q)
@@ -433,7 +447,7 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
                     self.model.tcp_frame(), np.zeros(3), plant.world_frame(),
                     plant.world_frame())
                 q = q + np.linalg.pinv(J) @ np.array([push[0], push[1],
-                                                      rim_z - p[2]])
+                                                      rest_z - p[2]])
             self._set_measured(q)
             self._step(1, follow=False)
             tracking = self._tracking()
@@ -515,6 +529,27 @@ class TestSearchByTouch(_SourceHarness, unittest.TestCase):
         p_final = self._tcp(tracking.q).translation()
         self.assertAlmostEqual(p_final[2], X_start.translation()[2] - 0.03,
                                delta=1e-3)
+
+    def test_caught_in_the_mouth_it_holds_still_and_presses_it_in(self):
+        from novaplan_drake.diff_ik_source import search_report
+        # The only way in: pressed 0.45 s on end within 1 mm of the axis
+        # (the mouth, 1.2 mm lower than the rim); the circling crosses the
+        # mouth in about 0.3 s.
+        self.capture = 0.0
+        _, tracking, inside, _ = self._run_into(
+            [0.0012, 0.0], mouth_radius=0.001, steps=4000)
+        self.assertTrue(inside)
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertEqual(tracking.search_phase, "entered")
+        self.assertGreaterEqual(tracking.search_catches, 1)
+        self.assertIn("caught in the mouth", search_report(tracking))
+        # Without the hold, the circling drags it out of the mouth.
+        self.setUp(DifferentialIkConfig(search_catch_hold_s=1e-3))
+        self.capture = 0.0
+        _, tracking, inside, _ = self._run_into(
+            [0.0012, 0.0], mouth_radius=0.001, steps=4000)
+        self.assertFalse(inside)
+        self.assertEqual(tracking.search_phase, "given up")
 
     def test_the_measured_tcp_circles_even_when_pressing_pushes_it_aside(
             self):
