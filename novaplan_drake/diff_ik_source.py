@@ -583,20 +583,12 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.time_behind = 0.0
         new.reachable_through = 0
         new.unreachable_index = -1
-        new.search_phase = ""
-        new.search_angle = 0.0
-        new.search_offset = np.zeros(3)
-        new.search_turn = 0.0
-        new.search_correction = np.zeros(2)
-        new.search_moved = np.zeros(2)
-        new.search_seconds = 0.0
-        new.search_skipped = 0.0
-        new.search_recent_z = ()
-        new.search_slid = 0.0
-        new.search_turn_seconds = 0.0
-        new.search_caught_at = -1.0
-        new.search_caught_xy = np.zeros(2)
-        new.search_catches = 0
+        # Each trajectory searches afresh: every search_* field as a new
+        # state has it.
+        fresh = TrackingState()
+        for field in dc.fields(TrackingState):
+            if field.name.startswith("search_"):
+                setattr(new, field.name, getattr(fresh, field.name))
         if trajectory.times.size == 0:
             self._fail(new, f"trajectory {trajectory.id} has no poses")
             return
@@ -797,28 +789,10 @@ class DifferentialIkTrajectorySource(LeafSystem):
         new.search_recent_z = (new.search_recent_z + (z_measured,))[
             -(keep + 1):]
         fell = max(new.search_recent_z) - z_measured
-        if z_measured < new.search_stall_z - config.search_entry_m:
-            if fell >= config.search_entry_m:
-                # In: the path goes on from where it is as low as the TCP,
-                # the search's offset kept.
-                new.search_phase = "entered"
-                resume = resume_time(new.trajectory, new.search_stall_time,
-                                     window[1], z_measured)
-                new.search_skipped = resume - new.search_stall_time
-                return None
-            if fell < 0.5 * config.search_entry_m:
-                # Sinking slowly, not falling: the object slides in the
-                # fingers. Where it stalled moves down with the TCP.
-                new.search_slid += new.search_stall_z - z_measured
-                new.search_stall_z = z_measured
-                if new.search_slid > config.search_max_slide_m:
-                    self._fail(new, (
-                        f"the held object slid in the fingers, pressed on "
-                        f"the opening's rim (a fall in goes "
-                        f"{1000 * config.search_entry_m:.0f} mm in "
-                        f"{config.search_entry_time_s:.2f} s): "
-                        f"{search_report(new)}"))
-                    return None
+        self._fall_or_slide(new, z_measured, fell, window[1])
+        if (new.search_phase == "entered"
+                or new.status == MotionStatus.FAILED):
+            return None
         caught = self._caught_in_the_mouth(new, z_measured, fell,
                                            p_measured[:2])
         spiral = spiral_offset(new.search_angle, config.search_pitch_m)[:2]
@@ -855,6 +829,33 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # axis, near enough), not about the world's origin.
         return RigidTransform(RotationMatrix.MakeZRotation(
             new.search_turn) @ X_stall.rotation(), p)
+
+    def _fall_or_slide(self, new: TrackingState, z_measured: float,
+                       fell: float, window_end: float):
+        """Past search_entry_m below where it stalled, the TCP that fell
+        that far within search_entry_time_s is in (the path goes on from
+        where it is as low as the TCP, the search's offset kept); one that
+        sank slowly is the object sliding in the fingers: where it stalled
+        moves down with the TCP, and past search_max_slide_m the motion
+        fails."""
+        config = self._config
+        if z_measured >= new.search_stall_z - config.search_entry_m:
+            return
+        if fell >= config.search_entry_m:
+            new.search_phase = "entered"
+            resume = resume_time(new.trajectory, new.search_stall_time,
+                                 window_end, z_measured)
+            new.search_skipped = resume - new.search_stall_time
+        elif fell < 0.5 * config.search_entry_m:
+            new.search_slid += new.search_stall_z - z_measured
+            new.search_stall_z = z_measured
+            if new.search_slid > config.search_max_slide_m:
+                self._fail(new, (
+                    f"the held object slid in the fingers, pressed on the "
+                    f"opening's rim (a fall in goes "
+                    f"{1000 * config.search_entry_m:.0f} mm in "
+                    f"{config.search_entry_time_s:.2f} s): "
+                    f"{search_report(new)}"))
 
     def _caught_in_the_mouth(self, new: TrackingState, z_measured: float,
                              fell: float, xy_measured) -> bool:
