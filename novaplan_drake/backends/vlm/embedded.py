@@ -113,7 +113,7 @@ from novaplan_drake.backends.vlm.protocol import (
 from novaplan_drake.backends.vlm.rollout_analysis import (
     RolloutJudgeConfig,
     expected_goal,
-    judge_rollout,
+    judge_rollouts,
 )
 from novaplan_drake.backends.vlm.scene_graph import (
     CLOSED_CONTAINER_NOUNS,
@@ -684,9 +684,9 @@ class EmbeddedVlm:
         scene = self._scene(ROLLOUT_RANKING, observation,
                             name="observation")
         entries = []
-        for candidate in candidates:
-            verdict = judge_rollout(candidate.video.frames, scene, action,
-                                    self._judge)
+        verdicts = judge_rollouts([c.video.frames for c in candidates],
+                                  scene, action, self._judge)
+        for candidate, verdict in zip(candidates, verdicts):
             entries.append({"candidate_id": candidate.candidate_id,
                             "success": verdict.success,
                             "score": verdict.score,

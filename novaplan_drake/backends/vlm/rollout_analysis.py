@@ -30,7 +30,11 @@ scene graph perceived there (with depth):
   exp(-e^2 / (2 tolerance^2)) for the placement error e against the
   sub-goal pose (relative to the target as seen in the same frame; the
   tolerance is 10 mm or 2.5 pixels, whichever is larger), times 0.2 if the
-  object rests at another height.
+  object rests at another height. A sub-goal that fixes no place scores
+  0.5, except for the verbs in `consensus_verbs` (a hang): there the
+  object's last-frame centroid is compared with the other candidates'
+  (`judge_rollouts`, `consensus_placement`), the same exponential of the
+  median distance.
 
 success needs every criterion at or above `success_min` (flow at half of
 it); score = 0.3 + 0.7 * mean on success and 0.2 * mean otherwise, so a
@@ -72,6 +76,28 @@ class RolloutJudgeConfig:
     placement_tolerance_px: float = 2.5
     # Every criterion at or above this for success (flow: half of it).
     success_min: float = 0.5
+    # The actions (verbs) whose sub-goal fixes no place the scene graph can
+    # compute but whose final place the candidates' consensus stands in
+    # for (`consensus_placement`): a hang (the mug beside the rack in the
+    # air is all a picture shows; a video whose goal moved 12-30 mm put the
+    # handle beside the arm, hang_mug seeds 1 and 3). Others with no place
+    # (insertions, pours, drawers) are judged 0.5 as before: the insertion
+    # fit corrects a misplaced goal at grounding.
+    consensus_verbs: tuple = ("hang",)
+    # Fewest candidates (with the object in their last frame) for a
+    # consensus: with two, neither is the odd one out.
+    consensus_min_candidates: int = 3
+
+    def __post_init__(self):
+        if (not isinstance(self.consensus_min_candidates, int)
+                or self.consensus_min_candidates < 3):
+            raise ValueError(f"RolloutJudgeConfig.consensus_min_candidates "
+                             f"must be an integer of at least 3, got "
+                             f"{self.consensus_min_candidates!r}")
+        for name in ("placement_tolerance", "placement_tolerance_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RolloutJudgeConfig.{name} must be "
+                                 f"positive, got {getattr(self, name)!r}")
 
 
 @dc.dataclass(frozen=True)
@@ -84,6 +110,12 @@ class RolloutVerdict:
     reason: str
     moved_objects: tuple = ()
     onset_frame: int | None = None
+    # The track object's centroid in the last frame (pixels, None if it is
+    # not seen there), the metres per pixel at the object, and whether the
+    # sub-goal fixed a place to judge it against (`expected_goal`).
+    final_centroid_px: tuple | None = None
+    metres_per_pixel: float = float("nan")
+    goal_fixed: bool = False
 
 
 def expected_goal(action: Action, scene: SceneGraph):
@@ -330,12 +362,7 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
                 "final_frame_matches_subgoal": round(float(np.clip(
                     final_score, 0, 1)), 4)}
     floor = config.success_min
-    success = (criteria["correct_object_moved"] >= floor
-               and criteria["physically_plausible"] >= floor
-               and criteria["final_frame_matches_subgoal"] >= floor
-               and criteria["flow_matches_action"] >= floor / 2)
-    mean = float(np.mean(list(criteria.values())))
-    score = 0.3 + 0.7 * mean if success else 0.2 * mean
+    success, score = _success_and_score(criteria, config)
     notes = []
     if track not in moved:
         notes.append(f"the {track} does not move")
@@ -356,8 +383,91 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
     if final_note:
         notes.append(final_note)
     reason = "; ".join(notes) if notes else "clean rollout"
-    return RolloutVerdict(bool(success), float(round(score, 4)), criteria,
-                          reason[:500], moved, onset)
+    return RolloutVerdict(
+        success, score, criteria, reason[:500], moved, onset,
+        final_centroid_px=(None if final_c is None
+                           else (float(final_c[0]), float(final_c[1]))),
+        metres_per_pixel=float(camera.metres_per_pixel(
+            track_obj.position_W)),
+        goal_fixed=goal is not None)
+
+
+def _success_and_score(criteria: dict, config: RolloutJudgeConfig):
+    """(success, score) from the criteria: success needs each at or above
+    success_min (flow at half of it); score = 0.3 + 0.7 * mean on success
+    and 0.2 * mean otherwise, so that a failed rollout never outranks a
+    successful one."""
+    floor = config.success_min
+    success = (criteria["correct_object_moved"] >= floor
+               and criteria["physically_plausible"] >= floor
+               and criteria["final_frame_matches_subgoal"] >= floor
+               and criteria["flow_matches_action"] >= floor / 2)
+    mean = float(np.mean(list(criteria.values())))
+    score = 0.3 + 0.7 * mean if success else 0.2 * mean
+    return bool(success), float(round(score, 4))
+
+
+def consensus_placement(verdicts, config: RolloutJudgeConfig | None = None):
+    """Each rollout's final place against the others' (for sub-goals that
+    fix no place): exp(-d^2 / (2 tolerance^2)), d the median distance in
+    pixels from its object's last-frame centroid to the other rollouts'
+    (the tolerance as for final_frame_matches_subgoal, at the object); None
+    for a rollout whose object is not in its last frame, and for all when
+    fewer than `consensus_min_candidates` show it. A video model's samples
+    agree on where a sub-goal puts the object; the one whose goal moved is
+    the odd one out."""
+    config = config or RolloutJudgeConfig()
+    seen = [i for i, v in enumerate(verdicts)
+            if v.final_centroid_px is not None]
+    scores = [None] * len(verdicts)
+    if len(seen) < config.consensus_min_candidates:
+        return scores
+    centroids = np.array([verdicts[i].final_centroid_px for i in seen])
+    for row, i in enumerate(seen):
+        others = np.delete(centroids, row, axis=0)
+        distance = float(np.median(np.linalg.norm(
+            others - centroids[row], axis=1)))
+        metres_per_pixel = verdicts[i].metres_per_pixel
+        tolerance_px = config.placement_tolerance_px
+        if np.isfinite(metres_per_pixel) and metres_per_pixel > 0:
+            tolerance_px = max(tolerance_px,
+                               config.placement_tolerance / metres_per_pixel)
+        scores[i] = (math.exp(-0.5 * (distance / tolerance_px) ** 2),
+                     distance * (metres_per_pixel
+                                 if np.isfinite(metres_per_pixel) else 0.0))
+    return scores
+
+
+def judge_rollouts(videos_frames, scene: SceneGraph, action: Action,
+                   config: RolloutJudgeConfig | None = None) -> list:
+    """`judge_rollout` of each candidate of one action; where the sub-goal
+    fixes no place and the action's verb is one of
+    `config.consensus_verbs`, final_frame_matches_subgoal is the
+    candidates' consensus (`consensus_placement`) instead of 0.5."""
+    config = config or RolloutJudgeConfig()
+    verdicts = [judge_rollout(frames, scene, action, config)
+                for frames in videos_frames]
+    if action.verb not in config.consensus_verbs:
+        return verdicts
+    pending = [v if not v.goal_fixed and v.onset_frame is not None
+               else dc.replace(v, final_centroid_px=None) for v in verdicts]
+    agreed = consensus_placement(pending, config)
+    for i, found in enumerate(agreed):
+        if found is None:
+            continue
+        score, distance_m = found
+        verdict = verdicts[i]
+        criteria = dict(verdict.criteria,
+                        final_frame_matches_subgoal=round(score, 4))
+        success, total = _success_and_score(criteria, config)
+        note = (f"final place {1000 * distance_m:.0f} mm from the other "
+                f"rollouts' (median)")
+        reason = verdict.reason.replace("the sub-goal fixes no place", note)
+        if note not in reason:
+            reason = f"{reason}; {note}"
+        verdicts[i] = dc.replace(verdict, success=success, score=total,
+                                 criteria=criteria, reason=reason[:500])
+    return verdicts
 
 
 def _final_placement(frame, scene, action, goal, config):
