@@ -277,6 +277,72 @@ class TestRolloutRanking:
             vlm.rollout_ranking("g", PLACE_BLUE, observation, full)
 
 
+    def test_a_hang_is_judged_against_the_other_rollouts(self, hangs):
+        """A hang's sub-goal fixes no place the scene graph can compute;
+        the rollout whose goal moved (the placement error: the handle
+        beside the rack's arm) is the odd one out among the candidates and
+        ranks last, not a success; the three that agree do."""
+        observation, videos = hangs
+        names = ["clean_0", "misplaced", "clean_1", "clean_2"]
+        candidates = [RolloutCandidate(i, videos[n])
+                      for i, n in enumerate(names)]
+        scores = EmbeddedVlm().rollout_ranking(HANG, HANG_MUG, observation,
+                                               candidates)
+        by_name = dict(zip(names, scores))
+        assert not by_name["misplaced"].success, by_name["misplaced"].reason
+        assert "from the other rollouts'" in by_name["misplaced"].reason
+        for name in ("clean_0", "clean_1", "clean_2"):
+            assert by_name[name].success, by_name[name].reason
+            assert by_name[name].score > by_name["misplaced"].score
+            assert (by_name[name].final_frame_matches_subgoal
+                    > by_name["misplaced"].final_frame_matches_subgoal)
+
+    def test_two_hangs_are_no_consensus(self, hangs):
+        """With two candidates neither is the odd one out: both are judged
+        as before, 0.5 for a place the sub-goal does not fix."""
+        observation, videos = hangs
+        candidates = [RolloutCandidate(0, videos["clean_0"]),
+                      RolloutCandidate(1, videos["misplaced"])]
+        scores = EmbeddedVlm().rollout_ranking(HANG, HANG_MUG, observation,
+                                               candidates)
+        assert [s.final_frame_matches_subgoal for s in scores] == [0.5, 0.5]
+        assert all("fixes no place" in s.reason for s in scores)
+
+
+HANG = "Hang the red mug on the blue rack."
+HANG_MUG = Action("Hang the red mug on the blue rack.", "mug_red",
+                  verb="hang", object="mug_red", target="rack_blue",
+                  relation="on")
+
+
+@pytest.fixture(scope="module")
+def hangs():
+    """Rollouts of HANG_MUG: three clean (seeds 0-2) and one whose goal
+    moved 25-30 mm (the placement_error artifact)."""
+    scenario = scenario_with([("rack_blue", (0.62, 0.12, 0.0), 90.0),
+                              ("mug_red", (0.45, -0.15, 0.0), 0.0)])
+    station, context, observation = station_observation(scenario)
+    source = PlantSnapshotSource(station_plant(station))
+    source.attach(context)
+    videos = {}
+    for name, seed, probabilities in (
+            ("clean_0", 0, {}), ("clean_1", 1, {}), ("clean_2", 2, {}),
+            ("misplaced", 3, {"placement_error": 1.0})):
+        generator = TwinVideoGenerator(scenario.directives, source,
+                                       TwinVideoConfig(
+                                           width=320, height=180,
+                                           num_frames=12, severity="custom",
+                                           artifact_probabilities=(
+                                               probabilities),
+                                           placement_error_range_m=[
+                                               0.025, 0.03],
+                                           render_hidden=False))
+        (video,) = generator.generate(observation, HANG_MUG, seed=seed)
+        assert video.metadata["artifacts"] == list(probabilities)
+        videos[name] = video
+    return observation, videos
+
+
 # --------------------------------------------------------------------------
 # Verification and recovery.
 
