@@ -751,7 +751,6 @@ class MotionSource(LeafSystem):
     def _step_tracking(self, new: MotionSourceState, robot_state, now: float):
         config = self._config
         phase = new.phase
-        q_previous = new.tracking.q
         tracking = self._step_tracker(new.tracking, new.phase_trajectory,
                                       robot_state, now)
         new.tracking = tracking
@@ -768,7 +767,7 @@ class MotionSource(LeafSystem):
             return
         if tracking.status == MotionStatus.RUNNING:
             if config.check_tracking_collisions:
-                self._check_command_collision(new, now, elapsed, q_previous)
+                self._check_command_collision(new, now, elapsed)
                 if (new.status == MotionStatus.FAILED
                         or new.phase != phase):  # failed, maybe backing off
                     return
@@ -832,9 +831,18 @@ class MotionSource(LeafSystem):
         new.phase_start_time = now
         return True
 
-    def _check_command_collision(self, new, now, elapsed, q_previous):
+    def _check_command_collision(self, new, now, elapsed):
         collision_model = self._collision_model
-        q = new.tracking.q
+        q_now = new.tracking.q
+        # The command one period ahead, where it now heads: a collision
+        # there holds the command where it is, free and where the safety
+        # filter last saw it. (Held one period back instead, the command
+        # jumped a period's motion back in one filter step, which the
+        # filter refused, and then kept refusing, each held where the other
+        # was not: the back-off and the return after it never moved,
+        # search seed 9 and hang_mug seed 3, 2026-12-24.)
+        q = commanded_state(new.tracking, now + self._period,
+                            self._period)[0]
         backing_off = new.phase == MotionPhase.BACKOFF
         with collision_model.padding_as(
                 -self._config.tracking_collision_tolerance):
@@ -861,11 +869,11 @@ class MotionSource(LeafSystem):
                 return
             pairs = collision_model.describe_collisions(q,
                                                         new.gripper_opening)
-        # Hold the last command that was free, not the one that is not.
+        # Hold the command that is free, not the one that is not.
         self._fail(new, now, (
             f"{FailureKind.COLLISION}: {new.phase} of motion "
             f"{new.motion_id} at t={elapsed:.2f} s would collide: {pairs}"),
-            hold_q=q_previous)
+            hold_q=q_now)
 
     def _tcp_pose(self, q) -> RigidTransform:
         """X_WE at joint positions q, on the source's own plant."""

@@ -337,6 +337,57 @@ class TestMotionSource(MotionSourceHarness):
             self.assertEqual(report.failed_phase, failed_phase)
             self.assertIn("an obstacle box", report.reason)
 
+    def test_a_collision_ahead_holds_the_command_without_a_jump(self):
+        """A track stopped on a foreseen collision holds the command where
+        the safety filter last saw it: at no update does the command move
+        more than the filter's velocity limit allows in one of its 1 ms
+        periods. (Held where it was one 5 ms update before, it jumped back
+        that period's motion; the filter refused that, then each held where
+        the other was not, and the back-off never moved.)"""
+        self.collision_model.set_obstacle_boxes([ObstacleBox(
+            "wall", (0.12, 0.02, 0.08), RigidTransform([0.5, -0.05, 0.04]))])
+        # 20 cm in 0.4 s: fast enough that a period's motion is a jump.
+        motion = straight_motion(21, [0, 0.2, 0], duration=0.4)
+        self.make(MotionSourceConfig(reachability_samples=0))
+        self.dut.GetInputPort("grounded_motion").FixValue(self.context,
+                                                          motion)
+        _, velocity_upper = self.model.velocity_limits()
+        filter_period = 0.001
+        jumps, speeds = [], []
+        for _ in range(2000):
+            self.set_measured(self.q_desired())
+            q_before = self.q_desired()
+            scratch = self.context.Clone()
+            self.dut.CalcForcedUnrestrictedUpdate(
+                context=self.context, state=scratch.get_mutable_state())
+            self.context.SetTimeStateAndParametersFrom(scratch)
+            # The same instant, the updated state: what the filter sees
+            # next, less what it saw.
+            jumps.append(np.abs(self.q_desired() - q_before)
+                         / velocity_upper)
+            q_then = self.q_desired()
+            self.context.SetTime(self.context.get_time()
+                                 + self.config.ik.period)
+            speeds.append(np.max(np.abs(self.q_desired() - q_then)
+                                 / self.config.ik.period / velocity_upper))
+            if self.report().status == MotionStatus.FAILED:
+                break
+        report = self.report()
+        self.assertEqual(report.failure_kind, FailureKind.COLLISION,
+                         report.reason)
+        self.assertEqual(report.failed_phase, MotionPhase.TRACK)
+        # As it stopped the arm moved fast enough that a period's motion
+        # back would have been refused (more than the filter's period's
+        # worth at its limit)...
+        self.assertGreater(speeds[-2] * self.config.ik.period,
+                           1.2 * filter_period)
+        # ...and no update moved the command by a filter step's worth.
+        self.assertLess(float(np.max(jumps)), filter_period)
+        with self.collision_model.padding_as(
+                -self.config.tracking_collision_tolerance):
+            self.assertTrue(self.collision_model.is_collision_free(
+                self.q_desired(), 0.085))
+
     def test_failure_with_a_ready_pose_releases_backs_off_and_returns(self):
         """With a return configuration, a motion stopped on a foreseen
         collision mid-track lets go, backs off up its tool axis and goes
