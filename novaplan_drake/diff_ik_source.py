@@ -707,6 +707,16 @@ class DifferentialIkTrajectorySource(LeafSystem):
         V_WE_desired = spatial_velocity_to(X_WE_now, X_WE_next, config.period)
         self._parameters.set_nominal_joint_position(
             new.q_nominal if new.q_nominal.size else new.q)
+        # The position limits (less the margin) widened to the command
+        # where it already lies beyond them (a start inside the margin,
+        # or a step's overshoot): no velocity within the limits brings
+        # such a joint back inside in one step, and the QP had no solution
+        # at all (kNoSolutionFound, sorting seed 6), where the widened
+        # bound lets it go no further out.
+        margin = config.joint_limit_margin
+        self._parameters.set_joint_position_limits((
+            np.minimum(self._lower + margin, new.q),
+            np.maximum(self._upper - margin, new.q)))
         result = DoDifferentialInverseKinematics(
             new.q, new.v_previous, V_WE_desired, J_WE, self._parameters)
         if result.status != DifferentialInverseKinematicsStatus.kSolutionFound:

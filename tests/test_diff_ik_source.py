@@ -191,6 +191,33 @@ class TestDifferentialIkTrajectorySource(_SourceHarness, unittest.TestCase):
         self._step(5)
         self.assertEqual(self._tracking().status, MotionStatus.DONE)
 
+    def test_a_start_inside_the_limit_margin_is_tracked(self):
+        """A command that starts within joint_limit_margin of a position
+        limit, farther in than one step at the velocity limit brings back
+        (joint 1 at 2 mm from its limit), is tracked and goes no farther
+        out; before, the IK had no solution at all (kNoSolutionFound)."""
+        lower, upper = self.model.position_limits()
+        q0 = np.array(FR3_Q_READY)
+        q0[0] = upper[0] - 0.002
+        velocity = self.config.joint_velocity_fraction * \
+            self.model.velocity_limits()[1][0]
+        self.assertGreater(self.config.joint_limit_margin - 0.002,
+                           velocity * self.config.period)
+        self._set_measured(q0)
+        self.dut.ExecuteInitializationEvents(self.context)
+        trajectory = straight_line(self._tcp(q0), [0.0, 0.0, -0.05], 1.0)
+        self.dut.GetInputPort("trajectory").FixValue(self.context, trajectory)
+        peak = [q0[0]]
+        for _ in range(400):
+            self._step(1)
+            peak.append(self.dut.GetOutputPort("q_desired").Eval(
+                self.context)[0])
+            if self._tracking().status != MotionStatus.RUNNING:
+                break
+        tracking = self._tracking()
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertLessEqual(max(peak), q0[0] + 1e-9)
+
     def test_unreachable_pose_is_refused(self):
         """A pose 2 m away fails as unreachable before moving."""
         trajectory = straight_line(self.X_WE0, [1.5, 0, 0], 3.0)
