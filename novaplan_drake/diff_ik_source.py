@@ -423,6 +423,27 @@ def check_trajectory_speeds(trajectory: PoseTrajectory,
     return ""
 
 
+def differential_ik_step(q, v_last, V_WE_desired, J_WE, parameters,
+                         retry_scales=(0.9, 0.5)):
+    """(DoDifferentialInverseKinematics' result, the scale of
+    `V_WE_desired` it was solved for): where the QP reports no solution,
+    it is solved again for the same spatial velocity scaled down by each
+    of `retry_scales` in turn. Its solver fails on isolated inputs that
+    are feasible (v = 0 always is, inside the position limits): on
+    sorting seed 6 (2026-12-24) a carry's step had no solution at 1.0 of
+    its velocity and one at 0.95 and at 1.05, and the motion failed."""
+    result = DoDifferentialInverseKinematics(q, v_last, V_WE_desired, J_WE,
+                                             parameters)
+    if result.status != DifferentialInverseKinematicsStatus.kNoSolutionFound:
+        return result, 1.0
+    for scale in retry_scales:
+        retry = DoDifferentialInverseKinematics(
+            q, v_last, scale * np.asarray(V_WE_desired), J_WE, parameters)
+        if retry.status == DifferentialInverseKinematicsStatus.kSolutionFound:
+            return retry, float(scale)
+    return result, 1.0
+
+
 def solve_pose_ik(model: ArmControlModel, X_WE: RigidTransform,
                   q_guess: np.ndarray, position_tolerance: float = 1e-3,
                   rotation_tolerance: float = np.deg2rad(1.0)):
@@ -717,7 +738,7 @@ class DifferentialIkTrajectorySource(LeafSystem):
         self._parameters.set_joint_position_limits((
             np.minimum(self._lower + margin, new.q),
             np.maximum(self._upper - margin, new.q)))
-        result = DoDifferentialInverseKinematics(
+        result, _ = differential_ik_step(
             new.q, new.v_previous, V_WE_desired, J_WE, self._parameters)
         if result.status != DifferentialInverseKinematicsStatus.kSolutionFound:
             # kStuck: no joint velocity moves the TCP toward the path at

@@ -14,6 +14,7 @@ from pydrake.multibody.tree import JacobianWrtVariable
 
 from arm_fixtures import make_model
 from novaplan_drake.diff_ik_source import (
+    differential_ik_step,
     DifferentialIkConfig,
     DifferentialIkTrajectorySource,
     StepCommand,
@@ -79,6 +80,45 @@ class TestPureFunctions(unittest.TestCase):
                             ("search_catch_hold_s", 0.0)):
             with self.assertRaisesRegex(ValueError, name):
                 DifferentialIkConfig(**{name: value})
+
+    def test_a_step_the_solver_fails_on_is_solved_slower(self):
+        """A carry's step recorded on sorting seed 6: the QP reported no
+        solution for it (v = 0 is feasible); differential_ik_step solves it
+        for a slightly slower velocity, in the same direction, within the
+        limits."""
+        from pydrake.multibody.inverse_kinematics import (
+            DifferentialInverseKinematicsParameters,
+            DifferentialInverseKinematicsStatus,
+        )
+        data = np.load(pathlib.Path(__file__).parent / "data"
+                       / "sorting_seed6_ik_step.npz")
+        parameters = DifferentialInverseKinematicsParameters(
+            num_positions=7, num_velocities=7)
+        parameters.set_time_step(0.005)
+        parameters.set_joint_position_limits((data["position_lower"],
+                                              data["position_upper"]))
+        parameters.set_joint_velocity_limits((data["velocity_lower"],
+                                              data["velocity_upper"]))
+        parameters.set_end_effector_translational_velocity_limits(
+            [-1.0] * 3, [1.0] * 3)
+        parameters.set_end_effector_angular_speed_limit(2.0)
+        parameters.set_joint_centering_gain(np.eye(7))
+        parameters.set_nominal_joint_position(data["q"])
+        result, scale = differential_ik_step(
+            data["q"], data["v_last"], data["V_WE"], data["J_WE"],
+            parameters)
+        self.assertEqual(result.status,
+                         DifferentialInverseKinematicsStatus.kSolutionFound)
+        self.assertGreaterEqual(scale, 0.5)
+        v = np.array(result.joint_velocities).reshape(-1)
+        self.assertTrue(np.all(np.abs(v) <= data["velocity_upper"] + 1e-6))
+        V = data["J_WE"] @ v
+        cosine = V @ data["V_WE"] / (np.linalg.norm(V)
+                                     * np.linalg.norm(data["V_WE"]))
+        self.assertGreater(cosine, 0.99)
+        # Where the solver solves it as it is, no slowing.
+        if scale == 1.0:
+            self.skipTest("this solver solves the recorded step unscaled")
 
     def test_time_scale(self):
         """The path's clock runs at real time up to the slow-down lag, then
