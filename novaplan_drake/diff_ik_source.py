@@ -748,6 +748,15 @@ class DifferentialIkTrajectorySource(LeafSystem):
                 f"trajectory {trajectory.id} ({result.status})"))
             return
         new.v = np.array(result.joint_velocities).reshape(-1)
+        # The QP's angular speed limit is not a hard bound (a fast turn
+        # with a translation came out at 3.6 rad/s for a 2 rad/s limit;
+        # 2.56 on assembly seed 7, above the safety filter's 2.5, which
+        # then held the arm): scaled down along the same joint direction.
+        angular_speed = float(np.linalg.norm(J_WE[:3] @ new.v))
+        angular_limit = min(config.max_rotational_speed,
+                            FR3_MAX_ROTATIONAL_SPEED)
+        if angular_speed > angular_limit:
+            new.v = new.v * (angular_limit / angular_speed)
         q_next = new.q + 0.5 * (new.v_previous + new.v) * config.period
         plant.SetPositions(plant_context, q_next)
         X_WE_reached = plant.CalcRelativeTransform(

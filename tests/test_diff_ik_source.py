@@ -258,6 +258,43 @@ class TestDifferentialIkTrajectorySource(_SourceHarness, unittest.TestCase):
         self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
         self.assertLessEqual(max(peak), q0[0] + 1e-9)
 
+    def test_the_commanded_turn_stays_under_the_rotational_limit(self):
+        """A fast turn with a translation (2.4 rad/s about the TCP's axis
+        and one across it, 0.3 m/s): at no step does the command turn the
+        TCP faster than the IK's angular speed limit (the safety filter's
+        2.5 rad/s is above it). The QP's own limit let 2.56 rad/s through
+        on a carry (assembly seed 7, 2026-12-24), and the filter held the
+        arm from then on."""
+        limit = self.config.max_rotational_speed
+        duration = 0.5
+        times = np.linspace(0.0, duration, 60)
+        axis = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+        from pydrake.common.eigen_geometry import AngleAxis
+        poses = tuple(RigidTransform(
+            self.X_WE0.rotation() @ RotationMatrix(AngleAxis(
+                1.2 * t / duration, axis)),
+            self.X_WE0.translation() + np.array([0.15, 0.0, 0.0])
+            * t / duration) for t in times)
+        self.dut.GetInputPort("trajectory").FixValue(
+            self.context, PoseTrajectory(id=1, times=times, X_WE=poses))
+        plant = self.model.plant
+        plant_context = plant.CreateDefaultContext()
+        peak = 0.0
+        for _ in range(300):
+            self._step(1)
+            tracking = self._tracking()
+            plant.SetPositions(plant_context, tracking.q)
+            J = plant.CalcJacobianSpatialVelocity(
+                plant_context, JacobianWrtVariable.kV,
+                self.model.tcp_frame(), np.zeros(3), plant.world_frame(),
+                plant.world_frame())
+            peak = max(peak, float(np.linalg.norm(J[:3] @ tracking.v)))
+            if tracking.status != MotionStatus.RUNNING:
+                break
+        self.assertEqual(tracking.status, MotionStatus.DONE, tracking.reason)
+        self.assertGreater(peak, 0.9 * limit)  # the turn was at the limit
+        self.assertLessEqual(peak, limit + 1e-9)
+
     def test_unreachable_pose_is_refused(self):
         """A pose 2 m away fails as unreachable before moving."""
         trajectory = straight_line(self.X_WE0, [1.5, 0, 0], 3.0)
