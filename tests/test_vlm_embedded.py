@@ -220,27 +220,35 @@ PLACE_BLUE = Action("Put the blue block on the yellow block.", "block_blue",
                     relation="on")
 
 
-@pytest.fixture(scope="module")
-def rollouts():
-    scenario = scenario_with(ROLLOUT_SCENE)
+def twin_rollouts(objects, action, runs, **config):
+    """(observation, {name: video}) of `action` in `scenario_with(objects)`:
+    one twin rollout per (name, seed, artifact probabilities) of `runs`,
+    each with exactly the artifacts it was given (checked test-side)."""
+    scenario = scenario_with(objects)
     station, context, observation = station_observation(scenario)
     source = PlantSnapshotSource(station_plant(station))
     source.attach(context)
     videos = {}
-    for artifact in ("clean", "wrong_object", "telekinesis"):
-        probabilities = {} if artifact == "clean" else {artifact: 1.0}
+    for name, seed, probabilities in runs:
         generator = TwinVideoGenerator(scenario.directives, source,
                                        TwinVideoConfig(
                                            width=320, height=180,
-                                           num_frames=9, severity="custom",
+                                           severity="custom",
                                            artifact_probabilities=(
                                                probabilities),
-                                           render_hidden=False))
-        (video,) = generator.generate(observation, PLACE_BLUE, seed=0)
-        expected = [] if artifact == "clean" else [artifact]
-        assert video.metadata["artifacts"] == expected  # test-side only
-        videos[artifact] = video
+                                           render_hidden=False, **config))
+        (video,) = generator.generate(observation, action, seed=seed)
+        assert video.metadata["artifacts"] == list(probabilities)
+        videos[name] = video
     return observation, videos
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    return twin_rollouts(ROLLOUT_SCENE, PLACE_BLUE, [
+        (artifact, 0, {} if artifact == "clean" else {artifact: 1.0})
+        for artifact in ("clean", "wrong_object", "telekinesis")],
+        num_frames=9)
 
 
 class TestRolloutRanking:
@@ -319,28 +327,12 @@ HANG_MUG = Action("Hang the red mug on the blue rack.", "mug_red",
 def hangs():
     """Rollouts of HANG_MUG: three clean (seeds 0-2) and one whose goal
     moved 25-30 mm (the placement_error artifact)."""
-    scenario = scenario_with([("rack_blue", (0.62, 0.12, 0.0), 90.0),
-                              ("mug_red", (0.45, -0.15, 0.0), 0.0)])
-    station, context, observation = station_observation(scenario)
-    source = PlantSnapshotSource(station_plant(station))
-    source.attach(context)
-    videos = {}
-    for name, seed, probabilities in (
-            ("clean_0", 0, {}), ("clean_1", 1, {}), ("clean_2", 2, {}),
-            ("misplaced", 3, {"placement_error": 1.0})):
-        generator = TwinVideoGenerator(scenario.directives, source,
-                                       TwinVideoConfig(
-                                           width=320, height=180,
-                                           num_frames=12, severity="custom",
-                                           artifact_probabilities=(
-                                               probabilities),
-                                           placement_error_range_m=[
-                                               0.025, 0.03],
-                                           render_hidden=False))
-        (video,) = generator.generate(observation, HANG_MUG, seed=seed)
-        assert video.metadata["artifacts"] == list(probabilities)
-        videos[name] = video
-    return observation, videos
+    return twin_rollouts(
+        [("rack_blue", (0.62, 0.12, 0.0), 90.0),
+         ("mug_red", (0.45, -0.15, 0.0), 0.0)], HANG_MUG,
+        [("clean_0", 0, {}), ("clean_1", 1, {}), ("clean_2", 2, {}),
+         ("misplaced", 3, {"placement_error": 1.0})],
+        num_frames=12, placement_error_range_m=[0.025, 0.03])
 
 
 # --------------------------------------------------------------------------
