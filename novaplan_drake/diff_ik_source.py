@@ -423,6 +423,11 @@ def check_trajectory_speeds(trajectory: PoseTrajectory,
     return ""
 
 
+# The fraction of the FR3's TCP rotational speed limit (the safety
+# filter's) that a command never exceeds.
+ANGULAR_SPEED_CAP = 0.95
+
+
 def differential_ik_step(q, v_last, V_WE_desired, J_WE, parameters,
                          retry_scales=(0.9, 0.5)):
     """(DoDifferentialInverseKinematics' result, the scale of
@@ -751,10 +756,12 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # The QP's angular speed limit is not a hard bound (a fast turn
         # with a translation came out at 3.6 rad/s for a 2 rad/s limit;
         # 2.56 on assembly seed 7, above the safety filter's 2.5, which
-        # then held the arm): scaled down along the same joint direction.
+        # then held the arm): a command that would turn the TCP faster
+        # than ANGULAR_SPEED_CAP of the FR3's limit is scaled down along
+        # the same joint direction. (Capped at the QP's own 2 rad/s, the
+        # pours of plant watering slowed and seeds 0 and 1 failed.)
         angular_speed = float(np.linalg.norm(J_WE[:3] @ new.v))
-        angular_limit = min(config.max_rotational_speed,
-                            FR3_MAX_ROTATIONAL_SPEED)
+        angular_limit = ANGULAR_SPEED_CAP * FR3_MAX_ROTATIONAL_SPEED
         if angular_speed > angular_limit:
             new.v = new.v * (angular_limit / angular_speed)
         q_next = new.q + 0.5 * (new.v_previous + new.v) * config.period

@@ -14,6 +14,8 @@ from pydrake.multibody.tree import JacobianWrtVariable
 
 from arm_fixtures import make_model
 from novaplan_drake.diff_ik_source import (
+    ANGULAR_SPEED_CAP,
+    FR3_MAX_ROTATIONAL_SPEED,
     differential_ik_step,
     DifferentialIkConfig,
     DifferentialIkTrajectorySource,
@@ -261,11 +263,11 @@ class TestDifferentialIkTrajectorySource(_SourceHarness, unittest.TestCase):
     def test_the_commanded_turn_stays_under_the_rotational_limit(self):
         """A fast turn with a translation (2.4 rad/s about the TCP's axis
         and one across it, 0.3 m/s): at no step does the command turn the
-        TCP faster than the IK's angular speed limit (the safety filter's
-        2.5 rad/s is above it). The QP's own limit let 2.56 rad/s through
-        on a carry (assembly seed 7, 2026-12-24), and the filter held the
-        arm from then on."""
-        limit = self.config.max_rotational_speed
+        TCP faster than ANGULAR_SPEED_CAP of the safety filter's 2.5
+        rad/s. The QP's own 2 rad/s limit let 3.6 rad/s through here, and
+        2.56 on a carry (assembly seed 7, 2026-12-24), after which the
+        filter held the arm."""
+        limit = ANGULAR_SPEED_CAP * FR3_MAX_ROTATIONAL_SPEED
         duration = 0.5
         times = np.linspace(0.0, duration, 60)
         axis = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
