@@ -209,6 +209,32 @@ def test_a_carry_through_a_bins_wall_comes_over_the_rim():
     assert bottoms.max() >= BIN_TOP + 0.015 - 1e-9
 
 
+def test_a_pour_through_a_rim_is_left_alone():
+    """Plant watering seed 0: the can tilted 44 degrees on the way and
+    was righted at the end, and the carry came over the pot's rim as a
+    loose opening's would: level, so that it never poured. A path that
+    tilts the object past insert_max_tilt_deg on the way is left as the
+    video has it; the same carry kept level comes over the rim."""
+    level = _diagonal_into_bin(0.12)
+    poured = []
+    for k, X in enumerate(level):
+        s = k / (len(level) - 1)
+        poured.append(RigidTransform(
+            RotationMatrix.MakeXRotation(math.radians(50.0)
+                                         * math.sin(math.pi * s)),
+            X.translation()))
+    walls = _bin_walls()
+    path, summary = _fit(poured, walls)
+    assert summary["rim_crossings"] > 0
+    assert summary["max_tilt_deg"] == pytest.approx(50.0, abs=1.0)
+    assert summary["tilt_deg"] < 1.0
+    assert not summary.get("over_rim") and "a pour" in summary[
+        "over_rim_skipped"], summary
+    assert path is poured
+    _, level_summary = _fit(level, walls)
+    assert level_summary["over_rim"], level_summary
+
+
 def test_a_carry_over_a_bins_rim_is_left_alone():
     """Into the bin from above the rim (no wall crossed): the video's
     carry as it is."""

@@ -426,8 +426,9 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     `insert_min_sectors` sectors (a tight opening, not a bin). A loose
     opening whose rim the carry passes through (`rim_crossings`) keeps the
     video's place and yaw but is reached over the rim by insertion_path
-    (summary["over_rim"], with times_s; `insert_over_open_rim`). A
-    refitted path's summary["descent_s"] is its descent into the opening
+    (summary["over_rim"], with times_s; `insert_over_open_rim`), unless
+    the path tilts the object more than `insert_max_tilt_deg` on the way
+    (a pour that rights the can at its end). A refitted path's summary["descent_s"] is its descent into the opening
     (from, to) in times_s.
     """
     summary = {"applied": False}
@@ -441,6 +442,12 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     R_move = (X_WO_end.rotation() @ X_WO0.rotation().inverse()).matrix()
     tilt = math.degrees(_tilt_of(R_move))
     summary["tilt_deg"] = tilt
+    # The most the path tilts the object on the way (a pour tilts and
+    # rights the can, its end level with its start).
+    R_start_inverse = X_WO0.rotation().inverse()
+    max_tilt = max(math.degrees(_tilt_of(
+        (X.rotation() @ R_start_inverse).matrix())) for X in X_WO_path)
+    summary["max_tilt_deg"] = max_tilt
     if tilt > config.insert_max_tilt_deg:
         summary["skipped"] = "the path tilts the object"
         return X_WO_path, None, summary
@@ -515,6 +522,15 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
                                   top - rise, turned, near)
         summary["rim_crossings"] = crossings
         if not (config.insert_over_open_rim and crossings):
+            return X_WO_path, None, summary
+        if max_tilt > config.insert_max_tilt_deg:
+            # A pour over a pot, not a set-down into a bin: the lift,
+            # transfer and descent would carry the can level and never
+            # tilt it (plant watering seed 0: 43.7 degrees on the way,
+            # 0.9 at the end, and no water poured).
+            summary["over_rim_skipped"] = (
+                f"the path tilts the object {max_tilt:.0f} degrees on the "
+                f"way (a pour)")
             return X_WO_path, None, summary
         # A loose opening the carry cuts the rim of: the video's place,
         # reached over the rim (its highest points) and straight down.
