@@ -55,7 +55,8 @@ def test_too_few_candidates_or_an_unseen_object_give_none():
 
 @pytest.mark.parametrize("field, value", [
     ("consensus_min_candidates", 2), ("consensus_min_candidates", 3.0),
-    ("placement_tolerance", 0.0), ("placement_tolerance_px", -1.0)])
+    ("placement_tolerance", 0.0), ("placement_tolerance_px", -1.0),
+    ("consensus_verbs", "hang"), ("consensus_verbs", ("hang", 3))])
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         RolloutJudgeConfig(**{field: value})

@@ -61,6 +61,11 @@ from novaplan_drake.backends.vlm.task_state import SIDE_DIRECTIONS
 from novaplan_drake.types import Action
 
 
+# The note of a rollout whose sub-goal fixes no place (judge_rollout),
+# replaced by the consensus where there is one (judge_rollouts).
+NO_PLACE_NOTE = "the sub-goal fixes no place"
+
+
 @dc.dataclass
 class RolloutJudgeConfig:
     """Thresholds of the rollout judge."""
@@ -89,6 +94,13 @@ class RolloutJudgeConfig:
     consensus_min_candidates: int = 3
 
     def __post_init__(self):
+        if isinstance(self.consensus_verbs, str) or not all(
+                isinstance(verb, str) for verb in self.consensus_verbs):
+            # A bare string would match its substrings.
+            raise ValueError(f"RolloutJudgeConfig.consensus_verbs must be "
+                             f"a sequence of verbs, got "
+                             f"{self.consensus_verbs!r}")
+        self.consensus_verbs = tuple(self.consensus_verbs)
         if (not isinstance(self.consensus_min_candidates, int)
                 or self.consensus_min_candidates < 3):
             raise ValueError(f"RolloutJudgeConfig.consensus_min_candidates "
@@ -354,7 +366,7 @@ def judge_rollout(frames: np.ndarray, scene: SceneGraph, action: Action,
             frames[-1], scene, action, goal, config)
     elif onset is not None and goal is None:
         flow = 0.5  # no place to compare with
-        final_score, final_note = 0.5, "the sub-goal fixes no place"
+        final_score, final_note = 0.5, NO_PLACE_NOTE
 
     criteria = {"correct_object_moved": round(correct, 4),
                 "physically_plausible": round(plausible, 4),
@@ -409,7 +421,8 @@ def _success_and_score(criteria: dict, config: RolloutJudgeConfig):
 
 def consensus_placement(verdicts, config: RolloutJudgeConfig | None = None):
     """Each rollout's final place against the others' (for sub-goals that
-    fix no place): exp(-d^2 / (2 tolerance^2)), d the median distance in
+    fix no place): (exp(-d^2 / (2 tolerance^2)), d in metres at the
+    object, 0 where its scale is unknown), d the median distance in
     pixels from its object's last-frame centroid to the other rollouts'
     (the tolerance as for final_frame_matches_subgoal, at the object); None
     for a rollout whose object is not in its last frame, and for all when
@@ -428,13 +441,14 @@ def consensus_placement(verdicts, config: RolloutJudgeConfig | None = None):
         distance = float(np.median(np.linalg.norm(
             others - centroids[row], axis=1)))
         metres_per_pixel = verdicts[i].metres_per_pixel
+        if not (np.isfinite(metres_per_pixel) and metres_per_pixel > 0):
+            metres_per_pixel = 0.0  # unknown: the pixel tolerance alone
         tolerance_px = config.placement_tolerance_px
-        if np.isfinite(metres_per_pixel) and metres_per_pixel > 0:
+        if metres_per_pixel > 0:
             tolerance_px = max(tolerance_px,
                                config.placement_tolerance / metres_per_pixel)
         scores[i] = (math.exp(-0.5 * (distance / tolerance_px) ** 2),
-                     distance * (metres_per_pixel
-                                 if np.isfinite(metres_per_pixel) else 0.0))
+                     distance * metres_per_pixel)
     return scores
 
 
@@ -462,7 +476,7 @@ def judge_rollouts(videos_frames, scene: SceneGraph, action: Action,
         success, total = _success_and_score(criteria, config)
         note = (f"final place {1000 * distance_m:.0f} mm from the other "
                 f"rollouts' (median)")
-        reason = verdict.reason.replace("the sub-goal fixes no place", note)
+        reason = verdict.reason.replace(NO_PLACE_NOTE, note)
         if note not in reason:
             reason = f"{reason}; {note}"
         verdicts[i] = dc.replace(verdict, success=success, score=total,
