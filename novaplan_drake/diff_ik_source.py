@@ -736,9 +736,9 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # The position limits (less the margin) widened to the command
         # where it already lies beyond them (a start inside the margin,
         # or a step's overshoot): no velocity within the limits brings
-        # such a joint back inside in one step, and the QP had no solution
-        # at all (kNoSolutionFound, sorting seed 6), where the widened
-        # bound lets it go no further out.
+        # such a joint back inside in one step, and the QP has no
+        # solution at all (kNoSolutionFound), where the widened bound
+        # lets it go no further out.
         margin = config.joint_limit_margin
         self._parameters.set_joint_position_limits((
             np.minimum(self._lower + margin, new.q),

@@ -428,8 +428,9 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
     video's place and yaw but is reached over the rim by insertion_path
     (summary["over_rim"], with times_s; `insert_over_open_rim`), unless
     the path tilts the object more than `insert_max_tilt_deg` on the way
-    (a pour that rights the can at its end). A refitted path's summary["descent_s"] is its descent into the opening
-    (from, to) in times_s.
+    (a pour that rights the can at its end). A refitted path's
+    summary["descent_s"] is its descent into the opening (from, to) in
+    times_s.
     """
     summary = {"applied": False}
     if not config.insert_fit or len(X_WO_path) < 2:
@@ -439,14 +440,15 @@ def insertion_fit(object_points_W: np.ndarray, obstacles_W: np.ndarray,
         summary["skipped"] = "no points"
         return X_WO_path, None, summary
     X_WO0, X_WO_end = X_WO_path[0], X_WO_path[-1]
-    R_move = (X_WO_end.rotation() @ X_WO0.rotation().inverse()).matrix()
-    tilt = math.degrees(_tilt_of(R_move))
-    summary["tilt_deg"] = tilt
-    # The most the path tilts the object on the way (a pour tilts and
-    # rights the can, its end level with its start).
     R_start_inverse = X_WO0.rotation().inverse()
-    max_tilt = max(math.degrees(_tilt_of(
-        (X.rotation() @ R_start_inverse).matrix())) for X in X_WO_path)
+    R_move = (X_WO_end.rotation() @ R_start_inverse).matrix()
+    # The tilt from the start at each pose: at the end, and the most on
+    # the way (a pour tilts and rights the can, its end level with its
+    # start).
+    tilts = [math.degrees(_tilt_of((X.rotation() @ R_start_inverse).matrix()))
+             for X in X_WO_path]
+    tilt, max_tilt = tilts[-1], max(tilts)
+    summary["tilt_deg"] = tilt
     summary["max_tilt_deg"] = max_tilt
     if tilt > config.insert_max_tilt_deg:
         summary["skipped"] = "the path tilts the object"
