@@ -732,7 +732,7 @@ class NovaPlanPlanner(LeafSystem):
         choice: RecoveryChoice = self._vlm.recovery_policy(
             self._goal, step_action, observation,
             imagined_observation(observation, target_frame),
-            state.last_verdict)
+            state.last_verdict, history=executed_actions(state.history))
         _add_time(state.timings, "vlm", start)
         state.recoveries += 1
         self._recorder.write_json(state.step,

@@ -105,6 +105,16 @@ class Observation(_Immutable):
                  f"images are {width}x{height}")
 
 
+# What the embedded backends take a side relation (left_of, right_of,
+# in_front_of, behind) of an Action to mean: the object on the table beside
+# the reference, this much table between their footprints (room for the
+# fingers that set it down). At 2 cm the robot's finger beside a 4 cm peg
+# reached into the assembly board's end as it set the peg down (the jammed
+# take-out, seed 1; the finger's outer face is about 4.6 cm from a gripped
+# peg's axis).
+SIDE_GAP_M = 0.05
+
+
 @dc.dataclass(frozen=True)
 class Action(_Immutable):
     """One sub-goal in language, with the fields embedded backends may read.

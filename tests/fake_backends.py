@@ -59,6 +59,7 @@ class FakeVlm:
         self.complete_after = complete_after
         self.progress = progress or {}
         self.calls = []
+        self.recovery_histories = []
         self.successes = 0
 
     def task_structure(self, goal, observation, history=(), *,
@@ -107,6 +108,7 @@ class FakeVlm:
     def recovery_policy(self, goal, action, current, target, verdict, *,
                         previous_recovery_actions=(), history=()):
         self.calls.append("recovery_policy")
+        self.recovery_histories.append(tuple(history))
         if self.recovery == RecoveryMode.NON_PREHENSILE:
             return RecoveryChoice(RecoveryMode.NON_PREHENSILE,
                                   prompt="poke it", contact_pixel=(3, 2),

@@ -244,6 +244,18 @@ class TestPhases(PlannerHarness):
         np.testing.assert_array_equal(self.video.calls[-1]["last_frame"],
                                       first.video.frames[-1])
 
+    def test_recovery_sees_the_steps_executed_before(self):
+        """The recovery policy gets the history (the embedded VLM takes a
+        part out of the board only once)."""
+        self.make(vlm=FakeVlm(verdicts=[True, False]))
+        self.update()
+        executed = self.reference().action
+        self.run_step()
+        while self.update().phase == Phase.PREPARE_STEP:
+            pass
+        self.run_step()
+        self.assertEqual(self.vlm.recovery_histories, [(executed,)])
+
     def test_attempts_are_bounded(self):
         """Always-false verdicts end the episode after the attempt bound."""
         self.make(vlm=FakeVlm(verdicts=[False] * 20,

@@ -9,6 +9,7 @@ SDFs).
 """
 
 import unittest
+from dataclasses import replace as dc_replace
 
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
@@ -20,6 +21,7 @@ from novaplan_drake.backends.embedded.twin_video import (
     HANG_LEAD_IN,
     HOLE_LEAD_IN,
     hole_frame_name,
+    hole_lead_out,
     _named_frames,
     SceneObject,
     TwinVideoConfig,
@@ -225,6 +227,69 @@ class HoleGoalTest(unittest.TestCase):
         self.assertTrue(all(o < 1e-6 for o in offsets[first:]))
         self.assertTrue(np.all(np.diff(heights[first:]) <= 1e-9))
         self.assertTrue(peg_insertion(X_WH.inverse() @ plan.X_WO[-1]))
+
+
+    def _jammed(self):
+        """The green peg jammed in its hole's mouth (the recovery
+        variant's settled lean), and an action that takes it out to the
+        table beside the board."""
+        from novaplan_drake.tasks.assembly import JAMMED_X_HP
+        board = self.objects["board_red"]
+        X_WH = board.X_WO @ board.frames_O["hole_peg_green"]
+        objects = dict(self.objects)
+        objects["peg_green"] = dc_replace(self.objects["peg_green"],
+                                          X_WO=X_WH @ JAMMED_X_HP)
+        take_out = Action(text="place the green peg on the table to the "
+                               "right of the red board",
+                          track_object="peg_green", verb="pick_place",
+                          object="peg_green", target="board_red",
+                          relation="right_of")
+        return objects, X_WH, take_out
+
+    def test_a_jammed_peg_comes_straight_up_out_of_its_hole(self):
+        objects, X_WH, take_out = self._jammed()
+        X_start = objects["peg_green"].X_WO
+        X_out = hole_lead_out(objects["peg_green"], objects)
+        np.testing.assert_allclose(X_out.translation()[:2],
+                                   X_start.translation()[:2])
+        self.assertAlmostEqual(X_out.translation()[2],
+                               X_WH.translation()[2] + HOLE_LEAD_IN)
+        np.testing.assert_allclose(X_out.rotation().matrix(),
+                                   X_start.rotation().matrix(), atol=1e-12)
+        # Not in its hole: standing on the table, or in another's hole.
+        self.assertIsNone(hole_lead_out(self.objects["peg_green"],
+                                        self.objects))
+        blue_hole = objects["board_red"].X_WO @ objects[
+            "board_red"].frames_O["hole_peg_blue"]
+        self.assertIsNone(hole_lead_out(dc_replace(
+            objects["peg_green"], X_WO=blue_hole), objects))
+        for action in (take_out, self.action):
+            plan = plan_rollout(action, objects,
+                                RigidTransform([1.1, 0.0, 0.5]),
+                                TwinVideoConfig(severity="clean"),
+                                np.random.default_rng(3),
+                                draw_artifacts=False)
+            p = np.array([X.translation() for X in plan.X_WO])
+            sideways = np.linalg.norm(p[:, :2] - X_start.translation()[:2],
+                                      axis=1)
+            # It does not move sideways before its bottom is at the
+            # lead-in height (out of the hole, 2 cm over the board).
+            rise = X_out.translation()[2] - X_start.translation()[2]
+            out = np.flatnonzero(p[:, 2] - X_start.translation()[2]
+                                 >= rise - 1e-9)
+            self.assertTrue(out.size, action.verb)
+            self.assertTrue(np.all(sideways[:out[0]] < 1e-9), action.verb)
+            # (The lead-out height falls between two frames.)
+            self.assertGreater(p[out[0] - 1, 2] - X_start.translation()[2],
+                               0.6 * rise)
+            self.assertGreater(sideways[-1], 0.0 if action is self.action
+                               else 0.05)
+
+    def test_the_take_out_ends_upright_on_the_table(self):
+        objects, _, take_out = self._jammed()
+        X_goal = goal_pose(take_out, objects, "peg_green")
+        self.assertAlmostEqual(X_goal.rotation().matrix()[2, 2], 1.0)
+        self.assertAlmostEqual(X_goal.translation()[2], 0.0, places=6)
 
 
 class NamedFramesTest(unittest.TestCase):

@@ -570,12 +570,58 @@ class TestIntoTheBoard:
         assert not stuck.success
         assert stuck.failure_mode == FailureMode.NO_CHANGE, stuck.reason
 
-    def test_the_recovery_grasps_again(self, peg_scenes):
+    def test_a_part_over_the_board_is_taken_out_first(self, peg_scenes):
+        # The recovery variant: the jammed peg hides its own hole, which the
+        # insertion's fit must see (so does one standing or lying on the
+        # board); it comes out to the table first, once,
+        # as the only proposal (an insertion's candidates would compete).
         task, scenes = peg_scenes
         vlm = EmbeddedVlm()
-        verdict = _verify_peg(vlm, task, scenes, "lying")
-        choice = vlm.recovery_policy(task.instruction, task.oracle_plan(0)[0],
-                                     scenes["lying"], scenes["inserted"].rgb,
-                                     verdict)
-        assert choice.mode == RecoveryMode.GRASP
-        assert "upright" in choice.reason
+        for start in ("jammed", "on_board", "lying"):
+            structure = vlm.task_structure(task.instruction, scenes[start])
+            assert structure.horizon == 4
+            proposals = vlm.action_proposal(task.instruction, scenes[start],
+                                            num_proposals=3).proposals
+            assert {(a.verb, a.track_object, a.target) for a in proposals} \
+                == {("pick_place", "peg_yellow", "board_red")}, start
+            # Beside the board's end nearest the peg (+y): the shortest
+            # carry, over no other hole.
+            assert {a.relation for a in proposals} == {"left_of"}
+            assert "on the table to the left of the red board" in \
+                proposals[0].text
+            again = vlm.action_proposal(task.instruction, scenes[start],
+                                        num_proposals=1,
+                                        history=proposals[:1]).proposals
+            assert again[0].verb == "insert", start
+        # Standing on the table, it is inserted at once.
+        first = vlm.action_proposal(task.instruction, scenes["start"],
+                                    num_proposals=1).proposals[0]
+        assert (first.verb, first.track_object) == ("insert", "peg_yellow")
+        assert vlm.task_structure(task.instruction,
+                                  scenes["start"]).horizon == 3
+
+    def test_the_recovery_takes_it_out_once_then_grasps_again(
+            self, peg_scenes):
+        # Left over the board (lying on it, standing on it, half in), the
+        # peg hides its hole: the re-plan takes it out to the table first;
+        # once it was taken out, a new grasp inserts it from where it is.
+        task, scenes = peg_scenes
+        insert = task.oracle_plan(0)[0]
+        take_out = Action(text="Place the yellow peg on the table to the "
+                               "left of the red board.",
+                          track_object="peg_yellow", object="peg_yellow",
+                          target="board_red", relation="left_of")
+        for name in ("lying", "on_board", "half"):
+            vlm = EmbeddedVlm()
+            verdict = _verify_peg(vlm, task, scenes, name)
+            choice = vlm.recovery_policy(task.instruction, insert,
+                                         scenes[name],
+                                         scenes["inserted"].rgb, verdict)
+            assert choice.mode == RecoveryMode.REPLAN, (name, choice.reason)
+            assert "taken out to the table first" in choice.reason
+            choice = vlm.recovery_policy(task.instruction, insert,
+                                         scenes[name],
+                                         scenes["inserted"].rgb, verdict,
+                                         history=[take_out])
+            assert choice.mode == RecoveryMode.GRASP, (name, choice.reason)
+            assert "upright" in choice.reason

@@ -73,6 +73,7 @@ from novaplan_drake.types import (
     Action,
     CameraIntrinsics,
     GeneratedVideo,
+    SIDE_GAP_M,
     Observation,
     _Immutable,
     fingertip_index,
@@ -420,6 +421,33 @@ def hole_frame_name(action: Action, objects: dict, moved: str):
     return None
 
 
+# A part that starts in its hole (jammed in its mouth, half in) comes out
+# straight up to the lead-in height first: carried on the arc at once it
+# would be dragged sideways through the hole's wall. The fraction of the
+# carry that the lift out takes:
+LEAD_OUT_CARRY_SPLIT = 0.2
+# How far off its hole's axis (the bottom centre) a part still counts as
+# in it: a tilted part's bottom leans off by a few millimetres.
+LEAD_OUT_AXIS_RADIUS = 0.01
+
+
+def hole_lead_out(obj: SceneObject, objects: dict) -> RigidTransform | None:
+    """The object's pose lifted straight up out of its own hole (some
+    object's frame hole_<object>) to HOLE_LEAD_IN above the floor, keeping
+    its orientation; None where it is not in its hole."""
+    for other in objects.values():
+        frame = other.frames_O.get(f"hole_{obj.name}")
+        if other.name == obj.name or frame is None:
+            continue
+        p_WH = (other.X_WO @ frame).translation()
+        p_WO = obj.X_WO.translation()
+        if (np.linalg.norm(p_WO[:2] - p_WH[:2]) <= LEAD_OUT_AXIS_RADIUS
+                and p_WO[2] < p_WH[2] + HOLE_LEAD_IN):
+            return RigidTransform(obj.X_WO.rotation(), np.append(
+                p_WO[:2], p_WH[2] + HOLE_LEAD_IN))
+    return None
+
+
 def hole_goal(obj: SceneObject, target: SceneObject,
               frame: str) -> RigidTransform:
     """The object in its hole: its bottom centre on the hole's floor,
@@ -534,7 +562,7 @@ def goal_pose(action: Action, objects: dict, moved: str) -> RigidTransform:
             direction[2] = 0
             direction = _unit(direction)
         gap = (target.half_extents[:2].max() + obj.half_extents[:2].max()
-               + (0.0 if relation == "toward" else 0.02))
+               + (0.0 if relation == "toward" else SIDE_GAP_M))
         p = target.center_W() + gap * direction
         p[2] = target.bottom_z() + half_height
     else:
@@ -1006,6 +1034,8 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         X_WO_lead_in = RigidTransform(
             X_WO_goal.rotation(),
             X_WO_goal.translation() + [0.0, 0.0, HOLE_LEAD_IN])
+    X_WO_lead_out = None if pushing or pour_keys is not None else \
+        hole_lead_out(obj, objects)
     X_HO = X_WH_contact.inverse() @ obj.X_WO
     X_WH_goal = X_WO_goal @ X_HO.inverse()
     # Approach from above and behind the grasp, outside the object.
@@ -1020,15 +1050,24 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                               + [0, 0, 0.16])
 
     def carry_pose(k, s):
-        if pour_keys is not None:
+        X_WO_from = obj.X_WO
+        if X_WO_lead_out is not None and s >= LEAD_OUT_CARRY_SPLIT:
+            # Straight up out of the hole, then the rest of the carry from
+            # there.
+            X_WO_from = X_WO_lead_out
+            s = (s - LEAD_OUT_CARRY_SPLIT) / (1 - LEAD_OUT_CARRY_SPLIT)
+        if X_WO_lead_out is not None and X_WO_from is obj.X_WO:
+            pose = _interpolate(obj.X_WO, X_WO_lead_out,
+                                s / LEAD_OUT_CARRY_SPLIT)
+        elif pour_keys is not None:
             pose = _pour_pose_at(k, pour_keys, obj.X_WO, X_pre, X_pour,
                                  X_WO_goal, lift)
         elif X_WO_lead_in is None:
-            pose = _interpolate(obj.X_WO, X_WO_goal, s, lift)
+            pose = _interpolate(X_WO_from, X_WO_goal, s, lift)
         elif s < LEAD_IN_CARRY_SPLIT:
             # Up and over to the lead-in, ending level (no lift bump at
             # the arm), then along the last stretch.
-            pose = _interpolate(obj.X_WO, X_WO_lead_in,
+            pose = _interpolate(X_WO_from, X_WO_lead_in,
                                 s / LEAD_IN_CARRY_SPLIT)
         else:
             pose = _interpolate(

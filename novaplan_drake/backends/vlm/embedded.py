@@ -58,7 +58,9 @@ its height) and its top is at least `insert_min_depth_m` lower than it
 would be standing on the board's top, the height it showed standing on the
 table telling how much lower (for a part that never stood, the tallest of
 its set). Half in, jammed in a hole's mouth, standing on the board or lying
-on it fail, and a new grasp is the recovery. The target image cannot tell
+on it fail; such a part hides its own hole, so the recovery re-plans, and
+the re-plan takes it out to the table first (once; task_state), after that
+a new grasp is the recovery. The target image cannot tell
 these apart: a peg lying over its hole or jammed in it overlaps the
 imagined one as well as one that is in.
 
@@ -1142,7 +1144,8 @@ class EmbeddedVlm:
                           prior=now, name="target image")
         previous = [" ".join(p.lower().split())
                     for p in previous_recovery_actions]
-        plan = self._recovery_plan(action, verdict, now, aim, previous)
+        plan = self._recovery_plan(action, verdict, now, aim, previous,
+                                   history)
         mode = plan["mode"]
         if errs:
             choices = [m for m in (RecoveryMode.RETRY, RecoveryMode.GRASP,
@@ -1198,7 +1201,8 @@ class EmbeddedVlm:
         return f"Grasp the {display_name(action.track_object)} again " \
                f"(attempt {len(previous) + 1}) and complete: {action.text}"
 
-    def _recovery_plan(self, action, verdict, now, aim, previous) -> dict:
+    def _recovery_plan(self, action, verdict, now, aim, previous,
+                       history=()) -> dict:
         c = self._config
         track = action.track_object
         name = display_name(track)
@@ -1218,6 +1222,19 @@ class EmbeddedVlm:
         if obj is None:
             return dict(replan, why=f"the {name} is not in view, so no "
                                     f"local correction can be aimed")
+        board = _insert_receptacle(action, now)
+        if board is not None and footprint_contains(board, obj.xy) and \
+                not any(a.verb == "pick_place" and a.track_object == track
+                        for a in history):
+            # A new grasp from here goes in blind: the part hides the hole
+            # the insertion's fit must see (assembly seed 7: the blue peg
+            # stood on the board three times). The re-plan takes it out to
+            # the table first (task_state), once.
+            return dict(replan, why=f"the {name} is left over the "
+                                    f"{display_name(board.name)}, not in "
+                                    f"it, and hides its hole; it is taken "
+                                    f"out to the table first, then "
+                                    f"inserted with the hole in view")
         why = _only_a_grasp_recovers(action, now, obj, self._tight)
         if why is not None:
             return {"mode": RecoveryMode.GRASP,

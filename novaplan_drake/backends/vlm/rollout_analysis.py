@@ -58,7 +58,7 @@ from novaplan_drake.backends.vlm.scene_graph import (
     skin_mask,
 )
 from novaplan_drake.backends.vlm.task_state import SIDE_DIRECTIONS
-from novaplan_drake.types import Action
+from novaplan_drake.types import SIDE_GAP_M, Action
 
 
 # The note of a rollout whose sub-goal fixes no place (judge_rollout),
@@ -152,7 +152,7 @@ def expected_goal(action: Action, scene: SceneGraph):
         return target.xy.copy(), target.bottom_z
     if relation in SIDE_DIRECTIONS:
         gap = float(target.size[:2].max() / 2 + obj.size[:2].max() / 2
-                    + 0.02)
+                    + SIDE_GAP_M)
         return (target.xy + gap * np.asarray(SIDE_DIRECTIONS[relation]),
                 target.bottom_z)
     return None

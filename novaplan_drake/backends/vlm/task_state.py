@@ -21,7 +21,10 @@ that are valid *now*, best first:
   asked ("the other drawer" is one not opened last).
 - assembly: parts in the given order; a part counts as inserted once its
   insert step was executed (the history), since the catalogue has no
-  assembly parts to perceive yet.
+  assembly parts to perceive yet. A part that is next and already stands
+  over the receptacle (jammed in a hole's mouth, half in, on the board)
+  hides the hole it must go into, which the insertion's fit needs to see:
+  it is first taken out to free table beside the receptacle, once.
 - one sub-goal: done when the scene shows its relation, else the step.
   NovaFlow's objects: a mug hangs when it is off the table beside the rack
   (within the rack's measured footprint and the mug's size); a pour, or a
@@ -52,8 +55,9 @@ from novaplan_drake.backends.vlm.scene_graph import (
     SUPPORT_TABLE,
     SUPPORT_UNKNOWN,
     SceneGraph,
+    footprint_contains,
 )
-from novaplan_drake.types import Action
+from novaplan_drake.types import SIDE_GAP_M, Action
 
 # The cabinet of the search and drawer tasks (models/scene/cabinet.sdf).
 DEFAULT_DRAWERS = ("drawer_left", "drawer_right")
@@ -237,10 +241,11 @@ def _stack_above(scene: SceneGraph, name: str) -> list:
 
 
 def free_side(scene: SceneGraph, obj: str, reference: str,
-              margin: float = 0.02):
-    """A side relation (left_of, ...) of `reference` where `obj` would land
-    on free table in view, or None. The twin puts the object at the
-    reference's centre plus (half sizes + 2 cm) along the side."""
+              margin: float = SIDE_GAP_M, relations=tuple(SIDE_DIRECTIONS)):
+    """A side relation (one of `relations`: left_of, ...) of `reference`
+    where `obj` would land on free table in view, or None. The twin puts
+    the object at the reference's centre plus (half sizes + SIDE_GAP_M)
+    along the side."""
     ref = scene.get(reference)
     moved = scene.get(obj)
     if ref is None or moved is None:
@@ -249,8 +254,8 @@ def free_side(scene: SceneGraph, obj: str, reference: str,
     camera = scene.camera
     width, height = scene.image_size
     best = None
-    for relation, direction in SIDE_DIRECTIONS.items():
-        spot = ref.xy + gap * np.asarray(direction)
+    for relation in relations:
+        spot = ref.xy + gap * np.asarray(SIDE_DIRECTIONS[relation])
         clearance = math.inf
         for name, other in scene.objects.items():
             if name in (obj,) or not np.all(np.isfinite(other.position_W)):
@@ -542,6 +547,39 @@ def _search_state(task: SearchTask, scene: SceneGraph, history, drawers):
         coupling_reason="what to do next depends on what the drawers hold")
 
 
+# Where a part taken out of the receptacle goes: beside the receptacle's
+# ends (the assembly's board is long along y), never in front of it, the
+# far edge of the robot's reach, nor behind it, where the parts wait.
+TAKE_OUT_SIDES = ("left_of", "right_of")
+
+
+def _take_out_step(scene, part, receptacle, history) -> Step | None:
+    """The step that takes `part` out of `receptacle` to free table, when
+    the scene shows it over the receptacle and it was not taken out before
+    (once: a part that is still over it after that goes in from there)."""
+    obj, board = scene.get(part), scene.get(receptacle)
+    if obj is None or board is None or not np.all(np.isfinite(
+            obj.position_W)) or not footprint_contains(board, obj.xy):
+        return None
+    if any(a.verb == "pick_place" and a.track_object == part
+           for a in history):
+        return None
+    # The free side nearest the part: the shortest carry, not over the
+    # other holes.
+    nearest = sorted(TAKE_OUT_SIDES, key=lambda r: float(np.dot(
+        SIDE_DIRECTIONS[r], board.xy - obj.xy)))
+    side = next((r for r in nearest if free_side(
+        scene, part, receptacle, relations=(r,)) is not None), None)
+    if side is None:
+        return None
+    return Step(make_action("pick_place", part, receptacle, side),
+                f"the {display_name(part)} is over the "
+                f"{display_name(receptacle)} but not in (jammed or not "
+                f"seated) and hides its hole; it comes out to free table "
+                f"{_SIDE_WORDS[side]} the {display_name(receptacle)} first",
+                "clear")
+
+
 def _assembly_state(task: AssemblyTask, scene: SceneGraph, history):
     inserted = set(_history_objects(history, "insert"))
     order = list(task.order)
@@ -552,10 +590,14 @@ def _assembly_state(task: AssemblyTask, scene: SceneGraph, history):
                       f"{display_name(task.receptacle)}", p) for p in order)
     steps = []
     if done < len(order):
-        steps.append(Step(make_action("insert", order[done], task.receptacle,
-                                      "in"),
-                          f"the parts before the {display_name(order[done])}"
-                          f" are in; it is next in the order"))
+        # The only valid step while the part hides its hole: candidates of
+        # an insertion would compete with it in the ranking.
+        take_out = _take_out_step(scene, order[done], task.receptacle,
+                                  history)
+        steps.append(take_out or Step(
+            make_action("insert", order[done], task.receptacle, "in"),
+            f"the parts before the {display_name(order[done])} are in; it "
+            f"is next in the order"))
     dependencies = tuple(f"{subtasks[i - 1][0]} before {subtasks[i][0]}"
                          for i in range(max(done, 1), len(order)))
     return TaskState(
@@ -563,7 +605,8 @@ def _assembly_state(task: AssemblyTask, scene: SceneGraph, history):
         completed=tuple(d for d, _ in subtasks[:done]),
         pending=tuple(d for d, _ in subtasks[done:]),
         ordering_dependencies=dependencies, plan_in_advance=True,
-        steps=tuple(steps), remaining_steps=len(order) - done,
+        steps=tuple(steps), remaining_steps=len(order) - done
+        + sum(s.kind == "clear" for s in steps),
         relevant_objects=tuple(order) + (task.receptacle,),
         valid_objects=tuple(s.action.track_object for s in steps),
         phase="complete" if done == len(order) else
