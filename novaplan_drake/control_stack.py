@@ -126,6 +126,21 @@ def AddCommandChain(builder: DiagramBuilder, station: Diagram,
     return CommandChain(controller, safety_filter, torque_filter)
 
 
+def ik_config_for(scenario: Scenario,
+                  ik_config: DifferentialIkConfig | None = None
+                  ) -> DifferentialIkConfig:
+    """`ik_config` (the defaults if None) with its command turn-rate limit
+    (max_command_rotational_speed) at most the scenario's safety filter's
+    `safety.max_tcp_rotational_speed`: a command the filter refuses for
+    its turn rate holds the arm."""
+    ik_config = ik_config or DifferentialIkConfig()
+    if not scenario.safety.enabled:
+        return ik_config
+    return dc.replace(ik_config, max_command_rotational_speed=min(
+        ik_config.max_command_rotational_speed,
+        scenario.safety.max_tcp_rotational_speed))
+
+
 def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
                        scenario: Scenario,
                        ik_config: DifferentialIkConfig | None = None,
@@ -139,7 +154,7 @@ def AddArmControlStack(builder: DiagramBuilder, station: Diagram,
     source = builder.AddNamedSystem(
         f"{prefix}.trajectory_source",
         DifferentialIkTrajectorySource(
-            model, ik_config or DifferentialIkConfig(),
+            model, ik_config_for(scenario, ik_config),
             initial_gripper_opening=scenario.initial_gripper_opening))
     state = station.GetOutputPort(f"{prefix}.state_estimated")
     builder.Connect(state, source.GetInputPort("robot_state"))
@@ -194,6 +209,7 @@ def AddMotionSourceStack(builder: DiagramBuilder, station: Diagram,
     )
     from novaplan_drake.planning.transit import make_transit_collision_model
     config = config or MotionSourceConfig()
+    config = dc.replace(config, ik=ik_config_for(scenario, config.ik))
     prefix = scenario.arm_model
     collision_model = collision_model or make_transit_collision_model(
         scenario, padding=config.transit.padding,

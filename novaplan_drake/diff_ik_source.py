@@ -51,6 +51,11 @@ class DifferentialIkConfig:
     # Cartesian limits; lower keeps the tracking error small).
     max_translational_speed: float = 1.0
     max_rotational_speed: float = 2.0
+    # The TCP turn rate no command exceeds, rad/s (ANGULAR_SPEED_CAP of it;
+    # the QP's own limit above is not a hard bound): the command safety
+    # filter's limit, which AddArmControlStack sets from the scenario's
+    # `safety.max_tcp_rotational_speed`.
+    max_command_rotational_speed: float = FR3_MAX_ROTATIONAL_SPEED
     # Fraction of the joint velocity limits the IK may use.
     joint_velocity_fraction: float = 0.8
     # N.B. No joint acceleration limit inside the IK: with one, stopping
@@ -173,6 +178,12 @@ class DifferentialIkConfig:
         if not 0.0 <= self.slow_down_error < 1.0:
             raise ValueError(f"DifferentialIkConfig.slow_down_error must be "
                              f"in [0, 1), got {self.slow_down_error}")
+        if not 0.0 < self.max_command_rotational_speed <= \
+                FR3_MAX_ROTATIONAL_SPEED:
+            raise ValueError(
+                f"DifferentialIkConfig.max_command_rotational_speed must be "
+                f"in (0, {FR3_MAX_ROTATIONAL_SPEED}] rad/s (the FR3's "
+                f"limit), got {self.max_command_rotational_speed}")
         for name in ("max_time_behind", "slow_down_lookahead"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DifferentialIkConfig.{name} must be >= 0, "
@@ -423,8 +434,8 @@ def check_trajectory_speeds(trajectory: PoseTrajectory,
     return ""
 
 
-# The fraction of the FR3's TCP rotational speed limit (the safety
-# filter's) that a command never exceeds.
+# The fraction of DifferentialIkConfig.max_command_rotational_speed (the
+# safety filter's TCP turn-rate limit) that a command never exceeds.
 ANGULAR_SPEED_CAP = 0.95
 
 
@@ -490,6 +501,10 @@ class DifferentialIkTrajectorySource(LeafSystem):
       - `tracking` (abstract TrackingState) for logs and tests: the status,
         its reason, the peak pose error.
     """
+
+    @property
+    def config(self) -> DifferentialIkConfig:
+        return self._config
 
     def __init__(self, model: ArmControlModel,
                  config: DifferentialIkConfig = DifferentialIkConfig(),
@@ -757,11 +772,12 @@ class DifferentialIkTrajectorySource(LeafSystem):
         # with a translation came out at 3.6 rad/s for a 2 rad/s limit;
         # 2.56 on assembly seed 7, above the safety filter's 2.5, which
         # then held the arm): a command that would turn the TCP faster
-        # than ANGULAR_SPEED_CAP of the FR3's limit is scaled down along
+        # than ANGULAR_SPEED_CAP of the filter's limit is scaled down along
         # the same joint direction. (Capped at the QP's own 2 rad/s, the
         # pours of plant watering slowed and seeds 0 and 1 failed.)
         angular_speed = float(np.linalg.norm(J_WE[:3] @ new.v))
-        angular_limit = ANGULAR_SPEED_CAP * FR3_MAX_ROTATIONAL_SPEED
+        angular_limit = (ANGULAR_SPEED_CAP
+                         * config.max_command_rotational_speed)
         if angular_speed > angular_limit:
             new.v = new.v * (angular_limit / angular_speed)
         q_next = new.q + 0.5 * (new.v_previous + new.v) * config.period

@@ -399,6 +399,10 @@ class MotionSource(LeafSystem):
     def collision_model(self) -> TransitCollisionModel:
         return self._collision_model
 
+    @property
+    def config(self) -> MotionSourceConfig:
+        return self._config
+
     # ----- events -----
 
     def _state(self, context) -> MotionSourceState:

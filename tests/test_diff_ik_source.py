@@ -267,7 +267,22 @@ class TestDifferentialIkTrajectorySource(_SourceHarness, unittest.TestCase):
         rad/s. The QP's own 2 rad/s limit let 3.6 rad/s through here, and
         2.56 on a carry (assembly seed 7, 2026-12-24), after which the
         filter held the arm."""
-        limit = ANGULAR_SPEED_CAP * FR3_MAX_ROTATIONAL_SPEED
+        self._check_the_turn_cap(ANGULAR_SPEED_CAP * FR3_MAX_ROTATIONAL_SPEED)
+
+    def test_a_lower_filter_limit_lowers_the_turn_cap(self):
+        """A scenario's filter at 1.5 rad/s (ik_config_for sets
+        max_command_rotational_speed from it): the command stays under
+        ANGULAR_SPEED_CAP of 1.5, not of the FR3's 2.5."""
+        self.setUp(DifferentialIkConfig(max_command_rotational_speed=1.5))
+        self._check_the_turn_cap(ANGULAR_SPEED_CAP * 1.5)
+
+    def test_the_command_turn_limit_is_checked(self):
+        for bad in (0.0, -1.0, FR3_MAX_ROTATIONAL_SPEED + 0.1):
+            with self.assertRaisesRegex(ValueError,
+                                        "max_command_rotational_speed"):
+                DifferentialIkConfig(max_command_rotational_speed=bad)
+
+    def _check_the_turn_cap(self, limit):
         duration = 0.5
         times = np.linspace(0.0, duration, 60)
         axis = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])

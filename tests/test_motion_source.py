@@ -663,6 +663,29 @@ class TestMotionSource(MotionSourceHarness):
 
 
 class TestMotionSourceInTheStation(unittest.TestCase):
+    def test_the_command_turn_cap_is_the_safety_filter_s(self):
+        """The source's differential IK caps the command's turn rate at
+        the scenario's safety.max_tcp_rotational_speed (one setting), and
+        leaves the FR3's limit where the filter is off."""
+        import dataclasses as dc
+        from novaplan_drake.control_stack import ik_config_for
+        scenario = load_scenario(scenario_name="PickPlace",
+                                 scenario_text="{cameras: {}}")
+        self.assertEqual(ik_config_for(scenario).max_command_rotational_speed,
+                         scenario.safety.max_tcp_rotational_speed)
+        slow = dc.replace(scenario, safety=dc.replace(
+            scenario.safety, max_tcp_rotational_speed=1.2))
+        builder = DiagramBuilder()
+        station = builder.AddNamedSystem("station", MakeStation(slow))
+        stack = AddMotionSourceStack(builder, station, slow,
+                                     MakeArmControlModel(slow, station))
+        self.assertEqual(
+            stack.motion_source.config.ik.max_command_rotational_speed, 1.2)
+        off = dc.replace(slow, safety=dc.replace(slow.safety,
+                                                 enabled=False))
+        self.assertEqual(ik_config_for(off).max_command_rotational_speed,
+                         2.5)
+
     def test_grasp_and_lift_closes_the_loop(self):
         """In the station, the source grasps and lifts the block: done."""
         scenario = load_scenario(scenario_name="PickPlace",

@@ -478,6 +478,10 @@ def _peg_poses():
                                 [0.57, 0.08, board_top + radius]),
         "jammed": X_WH @ RigidTransform(RotationMatrix.MakeZRotation(0.7))
         @ JAMMED_X_HP,
+        # Taken out: on the table beside the board's +y end (its edge at
+        # y 0.12), and a little off where a video would put it.
+        "left_of_board": RigidTransform([0.62, 0.175, 0.0]),
+        "right_of_board": RigidTransform([0.60, -0.19, 0.0]),
     }
 
 
@@ -599,6 +603,29 @@ class TestIntoTheBoard:
         assert (first.verb, first.track_object) == ("insert", "peg_yellow")
         assert vlm.task_structure(task.instruction,
                                   scenes["start"]).horizon == 3
+
+    def test_a_take_out_is_judged_by_where_it_rests(self, peg_scenes):
+        # On the table on the named side of the board is a success wherever
+        # exactly; still over the board, or on the other side, is not.
+        task, scenes = peg_scenes
+        take_out = Action(text="Place the yellow peg on the table to the "
+                               "left of the red board.",
+                          track_object="peg_yellow", object="peg_yellow",
+                          target="board_red", relation="left_of")
+        expected = {"left_of_board": True, "jammed": False,
+                    "right_of_board": False, "on_board": False}
+        for name, success in expected.items():
+            vlm = EmbeddedVlm()
+            vlm.task_structure(task.instruction, scenes["jammed"])
+            verdict = vlm.transition_verification(
+                take_out, scenes["jammed"], scenes[name],
+                scenes["left_of_board"].rgb)
+            assert verdict.success == success, (name, verdict.reason)
+            if success:
+                assert "on the table left of the red board" in \
+                    verdict.reason
+            else:
+                assert verdict.failure_mode == FailureMode.OTHER, name
 
     def test_the_recovery_takes_it_out_once_then_grasps_again(
             self, peg_scenes):

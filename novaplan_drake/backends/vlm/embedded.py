@@ -134,6 +134,7 @@ from novaplan_drake.backends.vlm.scene_graph import (
 )
 from novaplan_drake.backends.vlm.task_state import (
     DEFAULT_DRAWERS,
+    SIDE_DIRECTIONS,
     Step,
     action_sentence,
     display_name,
@@ -768,6 +769,9 @@ class EmbeddedVlm:
         board = _insert_receptacle(action, s1)
         if board is not None:
             return self._verify_into_board(action, s0, s1, s2, board)
+        beside = self._verify_beside(action, s1)
+        if beside is not None:
+            return beside
         if any(o is not None and o.kind == OBJECT_KIND
                for o in (before, after, aim)):
             return self._verify_by_image(action, s0, s1, s2)
@@ -892,6 +896,43 @@ class EmbeddedVlm:
                     f"the {name} is near the goal but offset: {where}")
         return (False, FailureMode.OTHER,
                 f"the {name} was put elsewhere: {where}")
+
+    def _verify_beside(self, action, s1):
+        """(success, FailureMode, reason) for an object put on the table
+        beside a reference (a side relation: a part taken out of the board,
+        a block cleared off a tower), from depth: it rests on the table,
+        off the reference's footprint, on the named side. Where exactly
+        does not matter (the step only clears the way); the target image
+        would fail a peg set down 2 cm from where the video put it
+        (assembly_jammed seed 5). None without depth for both."""
+        if action.verb != "pick_place" or \
+                action.relation not in SIDE_DIRECTIONS or not action.target:
+            return None
+        name = display_name(action.track_object)
+        where = display_name(action.target)
+        after, reference = s1.get(action.track_object), s1.get(action.target)
+        if after is None or reference is None or not (
+                after.from_depth and reference.from_depth) or not (
+                np.all(np.isfinite(after.position_W))
+                and np.all(np.isfinite(reference.position_W))
+                and np.all(np.isfinite(reference.size))):
+            return None
+        side = float(np.dot(SIDE_DIRECTIONS[action.relation],
+                            after.xy - reference.xy))
+        facts = (f"{1000 * side:.0f} mm {action.relation.replace('_', ' ')}"
+                 f" the {where}'s centre, resting "
+                 f"{after.relation or 'unsupported'} "
+                 f"{display_name(after.support)}")
+        if after.support != SUPPORT_TABLE:
+            return (False, FailureMode.OTHER,
+                    f"the {name} is not on the table: {facts}")
+        if footprint_contains(reference, after.xy) or side <= 0.0:
+            return (False, FailureMode.OTHER,
+                    f"the {name} is not {action.relation.replace('_', ' ')}"
+                    f" the {where}: {facts}")
+        return (True, FailureMode.NONE,
+                f"the {name} is on the table "
+                f"{action.relation.replace('_', ' ')} the {where}: {facts}")
 
     def _verify_into_closed(self, action, s0, s1, container):
         """(success, FailureMode, reason) for a block put into a closed
