@@ -919,20 +919,18 @@ class EmbeddedVlm:
             return None
         side = float(np.dot(SIDE_DIRECTIONS[action.relation],
                             after.xy - reference.xy))
-        facts = (f"{1000 * side:.0f} mm {action.relation.replace('_', ' ')}"
-                 f" the {where}'s centre, resting "
-                 f"{after.relation or 'unsupported'} "
+        words = action.relation.replace("_", " ")
+        facts = (f"{1000 * side:.0f} mm {words} the {where}'s centre, "
+                 f"resting {after.relation or 'unsupported'} "
                  f"{display_name(after.support)}")
         if after.support != SUPPORT_TABLE:
             return (False, FailureMode.OTHER,
                     f"the {name} is not on the table: {facts}")
         if footprint_contains(reference, after.xy) or side <= 0.0:
             return (False, FailureMode.OTHER,
-                    f"the {name} is not {action.relation.replace('_', ' ')}"
-                    f" the {where}: {facts}")
+                    f"the {name} is not {words} the {where}: {facts}")
         return (True, FailureMode.NONE,
-                f"the {name} is on the table "
-                f"{action.relation.replace('_', ' ')} the {where}: {facts}")
+                f"the {name} is on the table {words} the {where}: {facts}")
 
     def _verify_into_closed(self, action, s0, s1, container):
         """(success, FailureMode, reason) for a block put into a closed
