@@ -168,13 +168,16 @@ class Beam:
 
 def beam_search(vlm, video, goal: str, observation: Observation, *,
                 horizon: int, beam_width: int, actions_per_beam: int,
-                videos_per_action: int, seed: int, timings: dict) -> list:
+                videos_per_action: int, seed: int, timings: dict,
+                history=()) -> list:
     """Strategic planning: a beam search over text plans to `horizon`.
 
     Each beam is extended by `actions_per_beam` proposals; each proposal is
     imagined `videos_per_action` times from the beam's imagined state; the
     best rollout's final frame is the new state, scored by the VLM's
-    progress estimate. Returns the best plan (a list of Actions).
+    progress estimate. `history`: the actions executed before (a re-plan
+    in the middle of an episode). Returns the best plan (a list of
+    Actions).
     """
     beams = [Beam((), observation, 0.0, horizon)]
     finished = []
@@ -184,7 +187,8 @@ def beam_search(vlm, video, goal: str, observation: Observation, *,
             start = time.perf_counter()
             proposals = vlm.action_proposal(
                 goal, beam.observation, num_proposals=actions_per_beam,
-                planned_actions=beam.actions, horizon=horizon - depth)
+                history=tuple(history), planned_actions=beam.actions,
+                horizon=horizon - depth)
             _add_time(timings, "vlm", start)
             if proposals.task_complete:
                 finished.append(beam)
@@ -203,8 +207,11 @@ def beam_search(vlm, video, goal: str, observation: Observation, *,
                 best = ranked[0]
                 state = imagined_observation(observation,
                                              best.video.frames[-1])
-                progress = vlm.rollout_score(goal, beam.actions + (action,),
-                                             observation, state.rgb)
+                # The executed steps too: the progress at the imagined
+                # state counts them (the assembly's inserted parts).
+                progress = vlm.rollout_score(
+                    goal, tuple(history) + beam.actions + (action,),
+                    observation, state.rgb)
                 _add_time(timings, "ranking", start)
                 candidates.append(Beam(
                     beam.actions + (action,), state,
@@ -496,8 +503,13 @@ class NovaPlanPlanner(LeafSystem):
                                   f"{len(state.plan)} steps")
             state.phase = Phase.PREPARE_STEP
             return False
+        # A re-plan (RecoveryMode.REPLAN) starts here again: what was done
+        # counts (without it the assembly's re-plan began with the peg
+        # already inserted, 2026-12-25).
+        history = executed_actions(state.history)
         start = time.perf_counter()
-        structure = self._vlm.task_structure(self._goal, observation)
+        structure = self._vlm.task_structure(self._goal, observation,
+                                             history)
         _add_time(state.timings, "vlm", start)
         mode = config.planning_mode
         if mode == "auto":
@@ -515,7 +527,8 @@ class NovaPlanPlanner(LeafSystem):
                 horizon=state.horizon, beam_width=config.beam_width,
                 actions_per_beam=config.actions_per_beam,
                 videos_per_action=config.videos_per_action,
-                seed=self._step_seed(state), timings=state.timings)
+                seed=self._step_seed(state), timings=state.timings,
+                history=history)
             state.plan_index = 0
             self._recorder.write_json(None, "plan.json", state.plan)
             self._log(state, now, "plan: " + " | ".join(

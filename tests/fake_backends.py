@@ -60,11 +60,14 @@ class FakeVlm:
         self.progress = progress or {}
         self.calls = []
         self.recovery_histories = []
+        self.structure_histories = []
+        self.proposal_histories = []
         self.successes = 0
 
     def task_structure(self, goal, observation, history=(), *,
                        horizon_bounds=(1, 8)):
         self.calls.append("task_structure")
+        self.structure_histories.append(tuple(history))
         mode = (PlanningMode.STRATEGIC if self.strategic
                 else PlanningMode.GREEDY)
         return TaskStructure(planning_mode=mode, horizon=self.horizon,
@@ -75,6 +78,7 @@ class FakeVlm:
                         history=(), planned_actions=(), horizon=1,
                         constraint_context=""):
         self.calls.append("action_proposal")
+        self.proposal_histories.append(tuple(history))
         return ActionProposals(proposals=tuple(
             self.proposals[:num_proposals]))
 

@@ -345,6 +345,33 @@ class TestBeamSearch(unittest.TestCase):
         self.assertEqual(len(state.plan), 2)
         self.assertIn("rollout_score", harness.vlm.calls)
 
+    def test_a_replan_keeps_what_was_done(self):
+        """A re-plan in the middle of a strategic episode (recovery REPLAN)
+        starts the task structure and the beam search from the steps
+        executed so far, not from nothing (the assembly's re-plan began
+        again with the peg already inserted)."""
+        harness = PlannerHarness()
+        harness.make(vlm=FakeVlm(strategic=True, horizon=2,
+                                 verdicts=[True, False],
+                                 recovery=RecoveryMode.REPLAN))
+        harness.update()
+        vlm = harness.vlm
+        self.assertEqual(vlm.structure_histories, [()])
+        executed = harness.reference().action
+        harness.run_step()
+        while harness.update().phase == Phase.PREPARE_STEP:
+            pass
+        calls = len(vlm.proposal_histories)
+        state = harness.run_step()
+        while state.phase in (Phase.RECOVER, Phase.START,
+                              Phase.PREPARE_STEP):
+            state = harness.update()
+        self.assertEqual(state.recoveries, 1)
+        self.assertEqual(vlm.structure_histories, [(), (executed,)])
+        self.assertTrue(vlm.proposal_histories[calls:])
+        self.assertTrue(all(h == (executed,)
+                            for h in vlm.proposal_histories[calls:]))
+
 
 if __name__ == "__main__":
     unittest.main()
