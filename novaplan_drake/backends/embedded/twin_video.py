@@ -1050,13 +1050,14 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                               + [0, 0, 0.16])
 
     def carry_pose(k, s):
+        # Straight up out of the hole first, then the rest of the carry
+        # from there.
         X_WO_from = obj.X_WO
-        if X_WO_lead_out is not None and s >= LEAD_OUT_CARRY_SPLIT:
-            # Straight up out of the hole, then the rest of the carry from
-            # there.
+        lifting = X_WO_lead_out is not None and s < LEAD_OUT_CARRY_SPLIT
+        if X_WO_lead_out is not None and not lifting:
             X_WO_from = X_WO_lead_out
             s = (s - LEAD_OUT_CARRY_SPLIT) / (1 - LEAD_OUT_CARRY_SPLIT)
-        if X_WO_lead_out is not None and X_WO_from is obj.X_WO:
+        if lifting:
             pose = _interpolate(obj.X_WO, X_WO_lead_out,
                                 s / LEAD_OUT_CARRY_SPLIT)
         elif pour_keys is not None:

@@ -142,6 +142,7 @@ from novaplan_drake.backends.vlm.task_state import (
     proud_of_floor,
     relation_shown,
     seated,
+    taken_out,
     task_state,
 )
 from novaplan_drake.types import (
@@ -1263,8 +1264,7 @@ class EmbeddedVlm:
                                     f"local correction can be aimed")
         board = _insert_receptacle(action, now)
         if board is not None and footprint_contains(board, obj.xy) and \
-                not any(a.verb == "pick_place" and a.track_object == track
-                        for a in history):
+                not taken_out(history, track):
             # A new grasp from here goes in blind: the part hides the hole
             # the insertion's fit must see (assembly seed 7: the blue peg
             # stood on the board three times). The re-plan takes it out to

@@ -553,6 +553,13 @@ def _search_state(task: SearchTask, scene: SceneGraph, history, drawers):
 TAKE_OUT_SIDES = ("left_of", "right_of")
 
 
+def taken_out(history, part: str) -> bool:
+    """Whether `part` was taken out to the table before (a pick_place of
+    it in the history: the assembly's only one)."""
+    return any(a.verb == "pick_place" and a.track_object == part
+               for a in history)
+
+
 def _take_out_step(scene, part, receptacle, history) -> Step | None:
     """The step that takes `part` out of `receptacle` to free table, when
     the scene shows it over the receptacle and it was not taken out before
@@ -561,8 +568,7 @@ def _take_out_step(scene, part, receptacle, history) -> Step | None:
     if obj is None or board is None or not np.all(np.isfinite(
             obj.position_W)) or not footprint_contains(board, obj.xy):
         return None
-    if any(a.verb == "pick_place" and a.track_object == part
-           for a in history):
+    if taken_out(history, part):
         return None
     # The free side nearest the part: the shortest carry, not over the
     # other holes.
