@@ -53,8 +53,8 @@ class DifferentialIkConfig:
     max_rotational_speed: float = 2.0
     # The TCP turn rate no command exceeds, rad/s (ANGULAR_SPEED_CAP of it;
     # the QP's own limit above is not a hard bound): the command safety
-    # filter's limit, which AddArmControlStack sets from the scenario's
-    # `safety.max_tcp_rotational_speed`.
+    # filter's limit, which control_stack.ik_config_for sets (in both
+    # stacks) from the scenario's `safety.max_tcp_rotational_speed`.
     max_command_rotational_speed: float = FR3_MAX_ROTATIONAL_SPEED
     # Fraction of the joint velocity limits the IK may use.
     joint_velocity_fraction: float = 0.8

@@ -367,7 +367,9 @@ class VisionLanguageModel(Protocol):
     def rollout_score(self, goal: str, actions: Sequence[Action],
                       observation: ImageLike,
                       final_image: ImageLike) -> RolloutProgress:
-        """How promising the state imagined after `actions` is."""
+        """How promising the state imagined after `actions` is (the steps
+        executed so far, then the planned ones; `observation` is the
+        current image)."""
         ...
 
     def transition_verification(self, action: Action, start: ImageLike,
