@@ -6,15 +6,18 @@ on prismatic joints, the blue block hidden in one of them by the task's
 seed); known answers from the tasks' predicates.
 """
 
+import dataclasses
 import unittest
 
 import numpy as np
 from pydrake.math import RigidTransform
 
 from novaplan_drake.backends.embedded.twin_video import (
+    DRAWER_LEAD_OUT_CLEARANCE,
     SLIDE_OPEN_FRACTION,
     TwinScene,
     TwinVideoConfig,
+    drawer_lead_out,
     goal_pose,
     plan_rollout,
 )
@@ -135,6 +138,56 @@ class DrawerTwinTest(unittest.TestCase):
         closed = goal_pose(self.action("close"), objects, self.hidden)
         self.assertTrue(closed.IsNearlyEqualTo(objects[self.hidden].X_WO,
                                                1e-12))
+
+    def test_a_block_comes_straight_up_out_of_the_drawer_and_over_the_front(
+            self):
+        """Taken from the open drawer to the cabinet's top, the block rises
+        straight up until its bottom clears the cabinet's top, and never
+        passes through the cabinet's front; on the table it has no
+        lead-out."""
+        drawer = self.scene.objects()[self.hidden]
+        opening = 0.107  # what search seed 9's first motion opened
+        self.scene.set_object_pose(self.hidden, drawer.slid_to(opening))
+        self.scene.set_object_pose(self.task.target, RigidTransform(
+            self.X_W_block.rotation(),
+            self.X_W_block.translation() + [opening, 0.0, 0.0]))
+        objects = self.scene.objects()
+        block, cabinet = objects[self.task.target], objects["cabinet"]
+        retrieve = Action(text="put the blue block on top of the cabinet",
+                          track_object=self.task.target, verb="pick_place",
+                          object=self.task.target, target="cabinet",
+                          relation="on")
+        goal = goal_pose(retrieve, objects, self.task.target)
+        X_out = drawer_lead_out(block, objects, goal)
+        np.testing.assert_allclose(X_out.translation()[:2],
+                                   block.X_WO.translation()[:2])
+        bottom_below_origin = block.X_WO.translation()[2] - block.bottom_z()
+        self.assertAlmostEqual(
+            X_out.translation()[2] - bottom_below_origin,
+            cabinet.top_z() + DRAWER_LEAD_OUT_CLEARANCE, places=9)
+        plan = plan_rollout(retrieve, objects, X_WCAMERA,
+                            TwinVideoConfig(severity="clean"),
+                            np.random.default_rng(4), draw_artifacts=False)
+        p = np.array([X.translation() for X in plan.X_WO])
+        start = block.X_WO.translation()
+        sideways = np.linalg.norm(p[:, :2] - start[:2], axis=1)
+        risen = np.flatnonzero(p[:, 2] >= X_out.translation()[2] - 1e-9)
+        self.assertTrue(risen.size)
+        self.assertTrue(np.all(sideways[:risen[0]] < 1e-9))
+        # The block's rear face (its half-diagonal behind its centre)
+        # is behind the cabinet's front only above the cabinet's top.
+        front_x = cabinet.X_WO.translation()[0] + cabinet.upper_O[0]
+        half_diagonal = float(np.linalg.norm(block.half_extents[:2]))
+        behind = p[:, 0] - half_diagonal < front_x
+        self.assertTrue(np.any(behind))
+        self.assertTrue(np.all(p[behind, 2] - bottom_below_origin
+                               >= cabinet.top_z() - 1e-9))
+        self.assertGreater(sideways[-1], 0.1)
+        # Back on the table (no drawer holds it): none.
+        on_table = dataclasses.replace(block, X_WO=RigidTransform(
+            [0.6, 0.3, bottom_below_origin]))
+        objects[self.task.target] = on_table
+        self.assertIsNone(drawer_lead_out(on_table, objects, goal))
 
 
 if __name__ == "__main__":

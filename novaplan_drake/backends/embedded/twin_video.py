@@ -448,6 +448,36 @@ def hole_lead_out(obj: SceneObject, objects: dict) -> RigidTransform | None:
     return None
 
 
+# An object that lies in a drawer comes straight up out of it first,
+# until its bottom is this far above both the drawer's top and where it
+# goes: carried on the arc at once, it would be dragged through the
+# drawer's wall and, on its way to the cabinet's top, through the
+# cabinet's front above the open drawer (search seed 9: the finger ran
+# into the front, the block was let go in the drawer).
+DRAWER_LEAD_OUT_CLEARANCE = 0.03
+
+
+def drawer_lead_out(obj: SceneObject, objects: dict,
+                    X_WO_goal: RigidTransform) -> RigidTransform | None:
+    """The object's pose lifted straight up out of the drawer it lies in
+    (a body on a slide whose box holds its centre) until its bottom is
+    DRAWER_LEAD_OUT_CLEARANCE above the higher of the drawer's top and
+    its bottom at X_WO_goal, keeping its orientation; None where it lies
+    in no drawer or is that high already."""
+    p_WO = obj.X_WO.translation()
+    bottom_below_origin = p_WO[2] - obj.bottom_z()
+    for other in objects.values():
+        if not other.slides or obj.name not in _riders(other, objects):
+            continue
+        goal_bottom = X_WO_goal.translation()[2] - bottom_below_origin
+        rise = (max(other.top_z(), goal_bottom)
+                + DRAWER_LEAD_OUT_CLEARANCE - obj.bottom_z())
+        if rise <= 0.0:
+            return None
+        return RigidTransform(obj.X_WO.rotation(), p_WO + [0.0, 0.0, rise])
+    return None
+
+
 def hole_goal(obj: SceneObject, target: SceneObject,
               frame: str) -> RigidTransform:
     """The object in its hole: its bottom centre on the hole's floor,
@@ -1034,8 +1064,11 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
         X_WO_lead_in = RigidTransform(
             X_WO_goal.rotation(),
             X_WO_goal.translation() + [0.0, 0.0, HOLE_LEAD_IN])
-    X_WO_lead_out = None if pushing or pour_keys is not None else \
-        hole_lead_out(obj, objects)
+    X_WO_lead_out = None
+    if not pushing and pour_keys is None:
+        X_WO_lead_out = hole_lead_out(obj, objects)
+        if X_WO_lead_out is None:
+            X_WO_lead_out = drawer_lead_out(obj, objects, X_WO_goal)
     X_HO = X_WH_contact.inverse() @ obj.X_WO
     X_WH_goal = X_WO_goal @ X_HO.inverse()
     # Approach from above and behind the grasp, outside the object.
@@ -1050,8 +1083,8 @@ def plan_rollout(action: Action, objects: dict, X_WCamera: RigidTransform,
                               + [0, 0, 0.16])
 
     def carry_pose(k, s):
-        # Straight up out of the hole first, then the rest of the carry
-        # from there.
+        # Straight up out of the hole (or the drawer) first, then the rest
+        # of the carry from there.
         X_WO_from = obj.X_WO
         lifting = X_WO_lead_out is not None and s < LEAD_OUT_CARRY_SPLIT
         if X_WO_lead_out is not None and not lifting:
