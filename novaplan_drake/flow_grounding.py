@@ -334,9 +334,15 @@ class FlowGroundingConfig:
     # to where the hand comes to rest (its image speed below
     # `hand_rest_speed_fraction` of its speed while carrying), the place a
     # hand stops to let go; an object still hidden there is released
-    # there. False ends the interval with the tracks.
+    # there. False ends the interval with the tracks. A hand whose
+    # jitter never lets it come that slow (a short, slow carry) rests at
+    # its slowest before it withdraws faster than
+    # `hand_withdraw_speed_factor` x its carrying speed (sorting seed 7:
+    # the yellow block's tracks ran out as it was lifted, no rest was
+    # found, and it was let go in the air where they ended).
     hand_follow_hidden_carry: bool = True
     hand_rest_speed_fraction: float = 0.5
+    hand_withdraw_speed_factor: float = 2.0
 
     # --- grasp selection
     # An object seen only from the top (a flat horizontal patch at most
@@ -577,6 +583,10 @@ class FlowGroundingConfig:
             raise ValueError(
                 f"FlowGroundingConfig.hand_rest_speed_fraction must be in "
                 f"(0, 1), got {self.hand_rest_speed_fraction}")
+        if not self.hand_withdraw_speed_factor > 1.0:
+            raise ValueError(
+                f"FlowGroundingConfig.hand_withdraw_speed_factor must be "
+                f"> 1, got {self.hand_withdraw_speed_factor}")
         for name in ("reanchor_gap_min_seen",
                      "reanchor_gap_min_area_fraction",
                      "reanchor_tail_min_valid_fraction",
@@ -2646,7 +2656,8 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
         return None
     rest = hand_rest_after(hand_track.keypoints_px, hand_track.valid, end,
                            moving_speed_px=moving_speed,
-                           rest_fraction=config.hand_rest_speed_fraction)
+                           rest_fraction=config.hand_rest_speed_fraction,
+                           withdraw_factor=config.hand_withdraw_speed_factor)
     if rest is None:
         return None
     new_end = int(rest[0])

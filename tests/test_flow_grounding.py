@@ -619,7 +619,9 @@ def test_motion_interval_from_tracks():
                                        visible) is None
 
 
-def _carry_into_a_box(rest_mask_pixels=0, tracks_return=False):
+def _carry_into_a_box(rest_mask_pixels=0, tracks_return=False,
+                      steps=(0, 0, 20, 20, 20, 20, 20, 20, 15, 2, 1, 2, 30,
+                             30)):
     """A hand carrying an object 20 px/frame from frame 2; the object's 10
     tracks run out at frame 7 as it goes into a box; the hand stops at
     frame 9 and withdraws from frame 12."""
@@ -631,7 +633,6 @@ def _carry_into_a_box(rest_mask_pixels=0, tracks_return=False):
     masks = np.zeros((num_frames, 40, 40), bool)
     masks[:8, 10:20, 10:20] = True
     masks[8:, 10:20, 10:10 + rest_mask_pixels // 10] = True
-    steps = [0, 0, 20, 20, 20, 20, 20, 20, 15, 2, 1, 2, 30, 30]
     u = np.concatenate([[0.0], np.cumsum(steps)])
     pixels = np.zeros((num_frames, 21, 2))
     pixels[:, :, 0] = u[:, None] + np.arange(21)[None, :]
@@ -659,8 +660,21 @@ def test_follow_hidden_carry_runs_to_where_the_hand_stops():
     visibility, masks, track = _carry_into_a_box()
     assert follow_hidden_carry((1, 10), visibility, masks, track,
                                config) is None
+    # A hand whose jitter (11-12 px) never falls to half its carrying
+    # speed rests at its slowest before it withdraws at 50 px/frame
+    # (sorting seed 7's yellow block had been let go where its tracks
+    # ended, in the air).
+    jittery = (0, 0, 20, 20, 20, 20, 20, 20, 15, 12, 11, 12, 50, 50)
+    visibility, masks, track = _carry_into_a_box(steps=jittery)
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 9), True)
+    assert follow_hidden_carry(
+        (1, 7), visibility, masks, track,
+        FlowGroundingConfig(hand_withdraw_speed_factor=3.0)) is None
     with pytest.raises(ValueError, match="hand_rest_speed_fraction"):
         FlowGroundingConfig(hand_rest_speed_fraction=0.0)
+    with pytest.raises(ValueError, match="hand_withdraw_speed_factor"):
+        FlowGroundingConfig(hand_withdraw_speed_factor=1.0)
 
 
 def test_smooth_poses_keeps_curves_and_the_ends():

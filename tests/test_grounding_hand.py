@@ -365,6 +365,30 @@ def test_hand_rest_is_the_first_quiet_run_after_the_start():
         hand_rest_after(pixels, valid, 0, moving_speed_px=0.0)
 
 
+def test_a_jittery_hand_rests_at_its_slowest_before_it_withdraws():
+    """A slow carry at 12 px/frame whose hand never comes below half of
+    that (an estimator's jitter of 8-9 px): no rest by the threshold;
+    with a withdraw factor the rest is the slowest step before the hand
+    moves off at 30 px/frame (of three steps' running median), and None
+    when it never moves off faster."""
+    speeds = [12, 12, 12, 11, 10, 8, 7, 8, 9, 30, 40, 30]
+    pixels = _resting_hand_pixels(speeds)
+    valid = np.ones(pixels.shape[0], dtype=bool)
+    assert hand_rest_after(pixels, valid, 2, moving_speed_px=12.0) is None
+    assert hand_rest_after(pixels, valid, 2, moving_speed_px=12.0,
+                           withdraw_factor=2.0) == (5, 9)
+    assert hand_rest_after(pixels, valid, 2, moving_speed_px=12.0,
+                           withdraw_factor=4.0) is None
+    # A hand that does stop keeps the first quiet run.
+    quiet = _resting_hand_pixels([12, 12, 12, 2, 1, 2, 30, 30])
+    assert hand_rest_after(quiet, np.ones(9, dtype=bool), 1,
+                           moving_speed_px=12.0,
+                           withdraw_factor=2.0) == (3, 6)
+    with pytest.raises(GroundingError, match="withdraw_factor"):
+        hand_rest_after(pixels, valid, 2, moving_speed_px=12.0,
+                        withdraw_factor=1.0)
+
+
 def test_non_prehensile_prompted_contact_keeps_the_tip_on_the_surface():
     """A prompted index contact is anchored and pressed 2 mm into the push."""
     scene = _make_scene()

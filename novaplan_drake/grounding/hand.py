@@ -201,7 +201,8 @@ def hand_pixel_speeds(keypoints_px, valid) -> np.ndarray:
 
 def hand_rest_after(keypoints_px, valid, start_frame: int, *,
                     moving_speed_px: float, rest_fraction: float = 0.5,
-                    min_rest_steps: int = 2):
+                    min_rest_steps: int = 2,
+                    withdraw_factor: float | None = None):
     """(first, last) frames of the first rest of the hand after
     `start_frame`, or None.
 
@@ -211,6 +212,13 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     at) for at least `min_rest_steps` steps. A hand that places an object
     and lets go stops there before it withdraws; `last` is the frame
     before it moves off again (or the last frame of the video).
+
+    With `withdraw_factor`, a hand that never comes below the threshold
+    (its estimator's jitter is as large, on a short, slow carry) rests
+    at its slowest step before it first moves faster than
+    withdraw_factor x `moving_speed_px` (it withdraws, faster than it
+    carried); `last` is the frame it moves off. None without such a
+    withdrawal.
     """
     if moving_speed_px <= 0 or not np.isfinite(moving_speed_px):
         raise GroundingError(f"moving_speed_px must be a positive number, "
@@ -240,7 +248,21 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
         if k - first >= min_rest_steps:
             # Steps first..k-1 are quiet: frames first..k.
             return first, k
-    return None
+    if withdraw_factor is None:
+        return None
+    if not withdraw_factor > 1.0:
+        raise GroundingError(f"withdraw_factor must be > 1, got "
+                             f"{withdraw_factor}")
+    start = max(int(start_frame), 0)
+    with np.errstate(invalid="ignore"):
+        fast = np.flatnonzero(smoothed[start:]
+                              > withdraw_factor * moving_speed_px)
+    if fast.size == 0 or fast[0] == 0:
+        return None
+    before = smoothed[start:start + fast[0]]
+    if not np.any(np.isfinite(before)):
+        return None
+    return start + int(np.nanargmin(before)), start + int(fast[0])
 
 
 # ---------------------------------------------------------------------------
