@@ -343,6 +343,14 @@ class FlowGroundingConfig:
     hand_follow_hidden_carry: bool = True
     hand_rest_speed_fraction: float = 0.5
     hand_withdraw_speed_factor: float = 2.0
+    # Where the object is still seen without its tracks (its mask shows
+    # at least `reanchor_tail_max_area_fraction` of its frame-0 area, in
+    # view to anchor the release on), it comes to rest where its mask's centroid moves less than
+    # `hand_follow_mask_rest_fraction` x its frame-0 size per frame: the
+    # hand's image speed is no measure of the object's where the carry
+    # runs along the view (search seed 9: the block was let go at the
+    # top of its arc, where it seemed to pause, 5 cm over the cabinet).
+    hand_follow_mask_rest_fraction: float = 0.1
 
     # --- grasp selection
     # An object seen only from the top (a flat horizontal patch at most
@@ -583,6 +591,10 @@ class FlowGroundingConfig:
             raise ValueError(
                 f"FlowGroundingConfig.hand_rest_speed_fraction must be in "
                 f"(0, 1), got {self.hand_rest_speed_fraction}")
+        if not 0.0 < self.hand_follow_mask_rest_fraction < 1.0:
+            raise ValueError(
+                f"FlowGroundingConfig.hand_follow_mask_rest_fraction must "
+                f"be in (0, 1), got {self.hand_follow_mask_rest_fraction}")
         if not self.hand_withdraw_speed_factor > 1.0:
             raise ValueError(
                 f"FlowGroundingConfig.hand_withdraw_speed_factor must be "
@@ -2620,6 +2632,49 @@ def _contact_fingertip_hidden(result: HandFlowResult, track: HandTrack,
     return bool(masks[frame, v, u]) and not bool(track.hand_mask[frame, v, u])
 
 
+def mask_rest_after(masks: np.ndarray, start_frame: int, *,
+                    speed_fraction: float, min_area_fraction: float,
+                    min_rest_steps: int = 2) -> int | None:
+    """The first frame at or after `start_frame` from which the object's
+    mask stays put, or None; None too where the mask is lost on the way
+    (once the object is seen again, the hand has let go and left it).
+
+    The mask is seen where it shows at least `min_area_fraction` of its
+    frame-0 area; it stays put where its centroid moves less than
+    `speed_fraction` x its frame-0 size (the square root of that area)
+    per frame, a running median of three steps against the
+    segmentation's flicker, for at least `min_rest_steps` steps.
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise GroundingError(f"masks must be (T, H, W), got shape "
+                             f"{masks.shape}")
+    areas = masks.reshape(masks.shape[0], -1).sum(axis=1)
+    if areas[0] == 0:
+        return None
+    centroids = np.full((masks.shape[0], 2), np.nan)
+    for k in np.flatnonzero(areas >= min_area_fraction * areas[0]):
+        rows, columns = np.nonzero(masks[k])
+        centroids[k] = columns.mean(), rows.mean()
+    steps = np.linalg.norm(np.diff(centroids, axis=0), axis=1)
+    threshold = speed_fraction * math.sqrt(float(areas[0]))
+    resting = np.zeros(steps.shape[0], dtype=bool)
+    for k in np.flatnonzero(np.isfinite(steps)):
+        window = steps[max(0, k - 1):k + 2]
+        resting[k] = np.median(window[np.isfinite(window)]) < threshold
+    k = max(int(start_frame), 0)
+    while k < steps.shape[0] and np.isfinite(steps[k]):
+        if not resting[k]:
+            k += 1
+            continue
+        first = k
+        while k < steps.shape[0] and resting[k]:
+            k += 1
+        if k - first >= min_rest_steps:
+            return first
+    return None
+
+
 def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
                         hand_track: HandTrack, config: FlowGroundingConfig):
     """((onset, end), release_hidden) when the object's tracks ran out
@@ -2630,9 +2685,13 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
     `min_visible_points` of them are visible in every frame; the object
     was still moving when the hand was (its speed at the end at least
     half its carrying speed, the 90th percentile over the interval). The
-    new end is the first frame of the hand's first rest after the old end
-    (where it arrived: later, its fingers open, which moves the
-    fingertips the hand flow follows);
+    new end is where the object, still seen, comes to rest
+    (mask_rest_after with `hand_follow_mask_rest_fraction`, where its
+    mask shows at least `reanchor_tail_max_area_fraction` of its frame-0
+    area); where it is not seen to, the
+    first frame of the hand's first rest after the old end (where it
+    arrived: later, its fingers open, which moves the fingertips the
+    hand flow follows);
     `release_hidden` when the object's mask there is smaller than
     `reanchor_tail_max_area_fraction` of its frame-0 mask (it is not in
     view to anchor the release on).
@@ -2654,13 +2713,18 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
     if moving_speed <= 0 or at_end.size == 0 or float(np.max(at_end)) < (
             0.5 * moving_speed):
         return None
-    rest = hand_rest_after(hand_track.keypoints_px, hand_track.valid, end,
-                           moving_speed_px=moving_speed,
-                           rest_fraction=config.hand_rest_speed_fraction,
-                           withdraw_factor=config.hand_withdraw_speed_factor)
-    if rest is None:
-        return None
-    new_end = int(rest[0])
+    new_end = mask_rest_after(
+        masks, end, speed_fraction=config.hand_follow_mask_rest_fraction,
+        min_area_fraction=config.reanchor_tail_max_area_fraction)
+    if new_end is None:
+        rest = hand_rest_after(
+            hand_track.keypoints_px, hand_track.valid, end,
+            moving_speed_px=moving_speed,
+            rest_fraction=config.hand_rest_speed_fraction,
+            withdraw_factor=config.hand_withdraw_speed_factor)
+        if rest is None:
+            return None
+        new_end = int(rest[0])
     area_0 = np.count_nonzero(masks[0])
     hidden = bool(np.count_nonzero(masks[new_end])
                   < config.reanchor_tail_max_area_fraction * area_0)

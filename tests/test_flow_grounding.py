@@ -27,6 +27,7 @@ from novaplan_drake.flow_grounding import (
     ground_reference_video, grounded_motion_from_relative_ee_transforms,
     check_hold_across_middle, select_grasp,
     grounded_motion_to_relative_ee_transforms, follow_hidden_carry,
+    mask_rest_after,
     hand_depth_scale,
     motion_interval_from_tracks,
     object_motions_to_relative_transforms, push_onto_object, push_path,
@@ -621,19 +622,23 @@ def test_motion_interval_from_tracks():
 
 def _carry_into_a_box(rest_mask_pixels=0, tracks_return=False,
                       steps=(0, 0, 20, 20, 20, 20, 20, 20, 15, 2, 1, 2, 30,
-                             30)):
+                             30), object_stops=9):
     """A hand carrying an object 20 px/frame from frame 2; the object's 10
     tracks run out at frame 7 as it goes into a box; the hand stops at
-    frame 9 and withdraws from frame 12."""
+    frame 9 and withdraws from frame 12. The object's mask (10 x 10 px)
+    moves with the hand until `object_stops`; from frame 8 it shows
+    `rest_mask_pixels` of it."""
     num_frames = 15
     visibility = np.zeros((num_frames, 10), bool)
     visibility[:8] = True
     if tracks_return:
         visibility[12:] = True
-    masks = np.zeros((num_frames, 40, 40), bool)
-    masks[:8, 10:20, 10:20] = True
-    masks[8:, 10:20, 10:10 + rest_mask_pixels // 10] = True
     u = np.concatenate([[0.0], np.cumsum(steps)])
+    masks = np.zeros((num_frames, 40, 400), bool)
+    for k in range(num_frames):
+        left = int(u[min(k, object_stops)])
+        width = 10 if k < 8 else rest_mask_pixels // 10
+        masks[k, 10:20, left:left + width] = True
     pixels = np.zeros((num_frames, 21, 2))
     pixels[:, :, 0] = u[:, None] + np.arange(21)[None, :]
     track = HandTrack(keypoints_C=np.ones((num_frames, 21, 3)),
@@ -675,6 +680,28 @@ def test_follow_hidden_carry_runs_to_where_the_hand_stops():
         FlowGroundingConfig(hand_rest_speed_fraction=0.0)
     with pytest.raises(ValueError, match="hand_withdraw_speed_factor"):
         FlowGroundingConfig(hand_withdraw_speed_factor=1.0)
+
+
+def test_follow_hidden_carry_ends_where_the_seen_object_stops():
+    """Without its tracks but still seen, the object is let go where its
+    mask stops (frame 11), though the hand seems to pause at frame 9 (a
+    carry along the view: search seed 9's block was let go at the top of
+    its arc); a mask lost on the way leaves it to the hand."""
+    config = FlowGroundingConfig()
+    visibility, masks, track = _carry_into_a_box(rest_mask_pixels=60,
+                                                 object_stops=11)
+    assert mask_rest_after(masks, 7, speed_fraction=0.1,
+                           min_area_fraction=0.5) == 11
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 11), False)
+    visibility, masks, track = _carry_into_a_box(rest_mask_pixels=30,
+                                                 object_stops=11)
+    assert mask_rest_after(masks, 7, speed_fraction=0.1,
+                           min_area_fraction=0.5) is None
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 9), True)
+    with pytest.raises(ValueError, match="hand_follow_mask_rest_fraction"):
+        FlowGroundingConfig(hand_follow_mask_rest_fraction=0.0)
 
 
 def test_smooth_poses_keeps_curves_and_the_ends():
