@@ -135,9 +135,11 @@ from novaplan_drake.grounding.end_effector import (
 from novaplan_drake.grounding.errors import GroundingError
 from novaplan_drake.grounding.hand import (
     HandFlowResult,
+    first_quiet_run,
     hand_flow_poses,
     hand_pixel_speeds,
     hand_rest_after,
+    running_median3,
 )
 from novaplan_drake.grounding.insertion import (
     across_faces, closes_across_faces, face_axes, insertion_fit, top_band)
@@ -345,11 +347,12 @@ class FlowGroundingConfig:
     hand_withdraw_speed_factor: float = 2.0
     # Where the object is still seen without its tracks (its mask shows
     # at least `reanchor_tail_max_area_fraction` of its frame-0 area, in
-    # view to anchor the release on), it comes to rest where its mask's centroid moves less than
-    # `hand_follow_mask_rest_fraction` x its frame-0 size per frame: the
-    # hand's image speed is no measure of the object's where the carry
-    # runs along the view (search seed 9: the block was let go at the
-    # top of its arc, where it seemed to pause, 5 cm over the cabinet).
+    # view to anchor the release on), it comes to rest where its mask's
+    # centroid moves less than `hand_follow_mask_rest_fraction` x its
+    # frame-0 size per frame: the hand's image speed is no measure of
+    # the object's where the carry runs along the view (search seed 9:
+    # the block was let go at the top of its arc, where it seemed to
+    # pause, 5 cm over the cabinet).
     hand_follow_mask_rest_fraction: float = 0.1
 
     # --- grasp selection
@@ -2657,22 +2660,15 @@ def mask_rest_after(masks: np.ndarray, start_frame: int, *,
         rows, columns = np.nonzero(masks[k])
         centroids[k] = columns.mean(), rows.mean()
     steps = np.linalg.norm(np.diff(centroids, axis=0), axis=1)
-    threshold = speed_fraction * math.sqrt(float(areas[0]))
-    resting = np.zeros(steps.shape[0], dtype=bool)
-    for k in np.flatnonzero(np.isfinite(steps)):
-        window = steps[max(0, k - 1):k + 2]
-        resting[k] = np.median(window[np.isfinite(window)]) < threshold
-    k = max(int(start_frame), 0)
-    while k < steps.shape[0] and np.isfinite(steps[k]):
-        if not resting[k]:
-            k += 1
-            continue
-        first = k
-        while k < steps.shape[0] and resting[k]:
-            k += 1
-        if k - first >= min_rest_steps:
-            return first
-    return None
+    seen = np.isfinite(steps)
+    with np.errstate(invalid="ignore"):
+        resting = seen & (running_median3(steps)
+                          < speed_fraction * math.sqrt(float(areas[0])))
+    start = max(int(start_frame), 0)
+    lost = np.flatnonzero(~seen[start:])
+    stop = start + int(lost[0]) if lost.size else steps.shape[0]
+    rest = first_quiet_run(resting[:stop], start, min_rest_steps)
+    return None if rest is None else rest[0]
 
 
 def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
@@ -2688,10 +2684,10 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
     new end is where the object, still seen, comes to rest
     (mask_rest_after with `hand_follow_mask_rest_fraction`, where its
     mask shows at least `reanchor_tail_max_area_fraction` of its frame-0
-    area); where it is not seen to, the
-    first frame of the hand's first rest after the old end (where it
-    arrived: later, its fingers open, which moves the fingertips the
-    hand flow follows);
+    area); where it is not seen to, the first frame of the hand's first
+    rest after the old end (hand_rest_after, with the withdrawal
+    fallback: where it arrived; later, its fingers open, which moves the
+    fingertips the hand flow follows);
     `release_hidden` when the object's mask there is smaller than
     `reanchor_tail_max_area_fraction` of its frame-0 mask (it is not in
     view to anchor the release on).

@@ -199,6 +199,36 @@ def hand_pixel_speeds(keypoints_px, valid) -> np.ndarray:
     return steps
 
 
+def running_median3(steps) -> np.ndarray:
+    """Per step, the median of it and its two neighbours (those that are
+    finite), against an estimator's jitter; NaN where none is."""
+    steps = np.asarray(steps, dtype=np.float64)
+    smoothed = np.full(steps.shape[0], np.nan)
+    for k in range(steps.shape[0]):
+        window = steps[max(0, k - 1):k + 2]
+        window = window[np.isfinite(window)]
+        if window.size:
+            smoothed[k] = np.median(window)
+    return smoothed
+
+
+def first_quiet_run(quiet, start: int, min_steps: int):
+    """(first, end) of the first run of at least `min_steps` True steps
+    at or after `start` (steps first..end-1), or None."""
+    quiet = np.asarray(quiet, dtype=bool)
+    k = max(int(start), 0)
+    while k < quiet.shape[0]:
+        if not quiet[k]:
+            k += 1
+            continue
+        first = k
+        while k < quiet.shape[0] and quiet[k]:
+            k += 1
+        if k - first >= min_steps:
+            return first, k
+    return None
+
+
 def hand_rest_after(keypoints_px, valid, start_frame: int, *,
                     moving_speed_px: float, rest_fraction: float = 0.5,
                     min_rest_steps: int = 2,
@@ -226,33 +256,18 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     if not 0.0 < rest_fraction < 1.0:
         raise GroundingError(f"rest_fraction must be in (0, 1), got "
                              f"{rest_fraction}")
-    steps = hand_pixel_speeds(keypoints_px, valid)
-    num_steps = steps.shape[0]
-    smoothed = np.full(num_steps, np.nan)
-    for k in range(num_steps):
-        window = steps[max(0, k - 1):k + 2]
-        window = window[np.isfinite(window)]
-        if window.size:
-            smoothed[k] = np.median(window)
-    threshold = rest_fraction * moving_speed_px
-    with np.errstate(invalid="ignore"):
-        resting = smoothed < threshold
-    k = max(int(start_frame), 0)
-    while k < num_steps:
-        if not resting[k]:
-            k += 1
-            continue
-        first = k
-        while k < num_steps and resting[k]:
-            k += 1
-        if k - first >= min_rest_steps:
-            # Steps first..k-1 are quiet: frames first..k.
-            return first, k
-    if withdraw_factor is None:
-        return None
-    if not withdraw_factor > 1.0:
+    if withdraw_factor is not None and not withdraw_factor > 1.0:
         raise GroundingError(f"withdraw_factor must be > 1, got "
                              f"{withdraw_factor}")
+    smoothed = running_median3(hand_pixel_speeds(keypoints_px, valid))
+    with np.errstate(invalid="ignore"):
+        resting = smoothed < rest_fraction * moving_speed_px
+    # Steps first..k-1 are quiet: frames first..k.
+    rest = first_quiet_run(resting, start_frame, min_rest_steps)
+    if rest is not None:
+        return rest
+    if withdraw_factor is None:
+        return None
     start = max(int(start_frame), 0)
     with np.errstate(invalid="ignore"):
         fast = np.flatnonzero(smoothed[start:]
