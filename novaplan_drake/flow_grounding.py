@@ -2638,9 +2638,13 @@ def _contact_fingertip_hidden(result: HandFlowResult, track: HandTrack,
 def mask_rest_after(masks: np.ndarray, start_frame: int, *,
                     speed_fraction: float, min_area_fraction: float,
                     min_rest_steps: int = 2) -> int | None:
-    """The first frame at or after `start_frame` from which the object's
-    mask stays put, or None; None too where the mask is lost on the way
-    (once the object is seen again, the hand has let go and left it).
+    """The first frame after `start_frame` from which the object's mask
+    stays put once it has moved on from there, or None; None too where
+    the mask is lost on the way (once the object is seen again, the hand
+    has let go and left it). A mask still at `start_frame` has not yet
+    come anywhere (assembly_jammed seed 9: the peg's mask held still
+    for two frames of the lift, read as its rest, and the peg was let
+    go there and fell over).
 
     The mask is seen where it shows at least `min_area_fraction` of its
     frame-0 area; it stays put where its centroid moves less than
@@ -2667,7 +2671,11 @@ def mask_rest_after(masks: np.ndarray, start_frame: int, *,
     start = max(int(start_frame), 0)
     lost = np.flatnonzero(~seen[start:])
     stop = start + int(lost[0]) if lost.size else steps.shape[0]
-    rest = first_quiet_run(resting[:stop], start, min_rest_steps)
+    moving = np.flatnonzero(~resting[start:stop])
+    if moving.size == 0:
+        return None
+    rest = first_quiet_run(resting[:stop], start + int(moving[0]),
+                           min_rest_steps)
     return None if rest is None else rest[0]
 
 

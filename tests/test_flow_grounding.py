@@ -704,6 +704,22 @@ def test_follow_hidden_carry_ends_where_the_seen_object_stops():
         FlowGroundingConfig(hand_follow_mask_rest_fraction=0.0)
 
 
+def test_a_mask_still_where_the_tracks_end_has_not_yet_come_to_rest():
+    """A 10 x 10 px mask that holds still for two frames where its tracks
+    end (frame 4, the start of a lift), then moves 10 px a frame, comes
+    to rest at frame 9, not at 4; one that never moves on has no rest."""
+    u = [0, 5, 10, 15, 20, 20, 20, 30, 40, 50, 50, 50, 50]
+    masks = np.zeros((len(u), 20, 80), bool)
+    for k, left in enumerate(u):
+        masks[k, 5:15, left:left + 10] = True
+    assert mask_rest_after(masks, 4, speed_fraction=0.1,
+                           min_area_fraction=0.5) == 9
+    still = masks.copy()
+    still[5:] = masks[4]
+    assert mask_rest_after(still, 4, speed_fraction=0.1,
+                           min_area_fraction=0.5) is None
+
+
 def test_smooth_poses_keeps_curves_and_the_ends():
     """A quadratic path stays exact; noise shrinks; the ends are kept."""
     frames = np.arange(12)
