@@ -2671,11 +2671,8 @@ def mask_rest_after(masks: np.ndarray, start_frame: int, *,
     start = max(int(start_frame), 0)
     lost = np.flatnonzero(~seen[start:])
     stop = start + int(lost[0]) if lost.size else steps.shape[0]
-    moving = np.flatnonzero(~resting[start:stop])
-    if moving.size == 0:
-        return None
-    rest = first_quiet_run(resting[:stop], start + int(moving[0]),
-                           min_rest_steps)
+    rest = first_quiet_run(resting[:stop], start, min_rest_steps,
+                           moved_first=True)
     return None if rest is None else rest[0]
 
 
@@ -2695,7 +2692,11 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
     area); where it is not seen to, the first frame of the hand's first
     rest after the old end (hand_rest_after, with the withdrawal
     fallback: where it arrived; later, its fingers open, which moves the
-    fingertips the hand flow follows);
+    fingertips the hand flow follows). Either rest comes once the object
+    or the hand has moved on from the old end: still there, it has not
+    yet arrived anywhere (assembly_jammed seed 9: a lying peg's tracks
+    ended as the hand closed on it, the hand was read as resting there,
+    and the peg was let go before it was lifted);
     `release_hidden` when the object's mask there is smaller than
     `reanchor_tail_max_area_fraction` of its frame-0 mask (it is not in
     view to anchor the release on).
@@ -2725,7 +2726,8 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
             hand_track.keypoints_px, hand_track.valid, end,
             moving_speed_px=moving_speed,
             rest_fraction=config.hand_rest_speed_fraction,
-            withdraw_factor=config.hand_withdraw_speed_factor)
+            withdraw_factor=config.hand_withdraw_speed_factor,
+            moved_first=True)
         if rest is None:
             return None
         new_end = int(rest[0])

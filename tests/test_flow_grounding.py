@@ -676,6 +676,13 @@ def test_follow_hidden_carry_runs_to_where_the_hand_stops():
     assert follow_hidden_carry(
         (1, 7), visibility, masks, track,
         FlowGroundingConfig(hand_withdraw_speed_factor=3.0)) is None
+    # A hand still where the tracks end (it closed on the object there)
+    # rests where it stops after the carry, not there (assembly_jammed
+    # seed 9's lying peg was let go before it was lifted).
+    closes_then_carries = (0, 0, 20, 20, 20, 20, 20, 2, 1, 2, 20, 20, 2, 1)
+    visibility, masks, track = _carry_into_a_box(steps=closes_then_carries)
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 12), True)
     with pytest.raises(ValueError, match="hand_rest_speed_fraction"):
         FlowGroundingConfig(hand_rest_speed_fraction=0.0)
     with pytest.raises(ValueError, match="hand_withdraw_speed_factor"):

@@ -379,6 +379,13 @@ def test_a_jittery_hand_rests_at_its_slowest_before_it_withdraws():
                            withdraw_factor=2.0) == (5, 9)
     assert hand_rest_after(pixels, valid, 2, moving_speed_px=12.0,
                            withdraw_factor=4.0) is None
+    # Moved first: a rest that begins at the start does not count.
+    assert hand_rest_after(pixels, valid, 5, moving_speed_px=12.0,
+                           withdraw_factor=2.0) == (5, 9)
+    assert hand_rest_after(pixels, valid, 5, moving_speed_px=12.0,
+                           rest_fraction=0.7) == (5, 8)
+    assert hand_rest_after(pixels, valid, 5, moving_speed_px=12.0,
+                           rest_fraction=0.7, moved_first=True) is None
     # A hand that does stop keeps the first quiet run.
     quiet = _resting_hand_pixels([12, 12, 12, 2, 1, 2, 30, 30])
     assert hand_rest_after(quiet, np.ones(9, dtype=bool), 1,

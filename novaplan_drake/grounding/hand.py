@@ -212,11 +212,19 @@ def running_median3(steps) -> np.ndarray:
     return smoothed
 
 
-def first_quiet_run(quiet, start: int, min_steps: int):
+def first_quiet_run(quiet, start: int, min_steps: int,
+                    moved_first: bool = False):
     """(first, end) of the first run of at least `min_steps` True steps
-    at or after `start` (steps first..end-1), or None."""
+    at or after `start` (steps first..end-1), or None; with
+    `moved_first`, the first one after a False step at or after `start`
+    (a run that begins at `start` is where it already was)."""
     quiet = np.asarray(quiet, dtype=bool)
     k = max(int(start), 0)
+    if moved_first:
+        moving = np.flatnonzero(~quiet[k:])
+        if moving.size == 0:
+            return None
+        k += int(moving[0])
     while k < quiet.shape[0]:
         if not quiet[k]:
             k += 1
@@ -232,7 +240,8 @@ def first_quiet_run(quiet, start: int, min_steps: int):
 def hand_rest_after(keypoints_px, valid, start_frame: int, *,
                     moving_speed_px: float, rest_fraction: float = 0.5,
                     min_rest_steps: int = 2,
-                    withdraw_factor: float | None = None):
+                    withdraw_factor: float | None = None,
+                    moved_first: bool = False):
     """(first, last) frames of the first rest of the hand after
     `start_frame`, or None.
 
@@ -248,7 +257,9 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     at its slowest step before it first moves faster than
     withdraw_factor x `moving_speed_px` (it withdraws, faster than it
     carried); `last` is the frame it moves off. None without such a
-    withdrawal.
+    withdrawal. With `moved_first`, a rest that begins at `start_frame`
+    does not count (first_quiet_run): the hand rests once it has moved
+    on from there.
     """
     if moving_speed_px <= 0 or not np.isfinite(moving_speed_px):
         raise GroundingError(f"moving_speed_px must be a positive number, "
@@ -263,12 +274,18 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     with np.errstate(invalid="ignore"):
         resting = smoothed < rest_fraction * moving_speed_px
     # Steps first..k-1 are quiet: frames first..k.
-    rest = first_quiet_run(resting, start_frame, min_rest_steps)
+    rest = first_quiet_run(resting, start_frame, min_rest_steps,
+                           moved_first)
     if rest is not None:
         return rest
     if withdraw_factor is None:
         return None
     start = max(int(start_frame), 0)
+    if moved_first:
+        moving = np.flatnonzero(~resting[start:])
+        if moving.size == 0:
+            return None
+        start += int(moving[0])
     with np.errstate(invalid="ignore"):
         fast = np.flatnonzero(smoothed[start:]
                               > withdraw_factor * moving_speed_px)
