@@ -212,6 +212,13 @@ def running_median3(steps) -> np.ndarray:
     return smoothed
 
 
+def first_moving_step(quiet, start: int) -> int | None:
+    """The first False step at or after `start`, or None."""
+    start = max(int(start), 0)
+    moving = np.flatnonzero(~np.asarray(quiet, dtype=bool)[start:])
+    return None if moving.size == 0 else start + int(moving[0])
+
+
 def first_quiet_run(quiet, start: int, min_steps: int,
                     moved_first: bool = False):
     """(first, end) of the first run of at least `min_steps` True steps
@@ -219,12 +226,10 @@ def first_quiet_run(quiet, start: int, min_steps: int,
     `moved_first`, the first one after a False step at or after `start`
     (a run that begins at `start` is where it already was)."""
     quiet = np.asarray(quiet, dtype=bool)
-    k = max(int(start), 0)
-    if moved_first:
-        moving = np.flatnonzero(~quiet[k:])
-        if moving.size == 0:
-            return None
-        k += int(moving[0])
+    k = (first_moving_step(quiet, start) if moved_first
+         else max(int(start), 0))
+    if k is None:
+        return None
     while k < quiet.shape[0]:
         if not quiet[k]:
             k += 1
@@ -280,12 +285,10 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
         return rest
     if withdraw_factor is None:
         return None
-    start = max(int(start_frame), 0)
-    if moved_first:
-        moving = np.flatnonzero(~resting[start:])
-        if moving.size == 0:
-            return None
-        start += int(moving[0])
+    start = (first_moving_step(resting, start_frame) if moved_first
+             else max(int(start_frame), 0))
+    if start is None:
+        return None
     with np.errstate(invalid="ignore"):
         fast = np.flatnonzero(smoothed[start:]
                               > withdraw_factor * moving_speed_px)
