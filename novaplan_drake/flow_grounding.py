@@ -2642,9 +2642,9 @@ def mask_rest_after(masks: np.ndarray, start_frame: int, *,
     stays put once it has moved on from there, or None; None too where
     the mask is lost on the way (once the object is seen again, the hand
     has let go and left it). A mask still at `start_frame` has not yet
-    come anywhere (assembly_jammed seed 9: the peg's mask held still
-    for two frames of the lift, read as its rest, and the peg was let
-    go there and fell over).
+    come anywhere: the object is still moving where its tracks ended
+    (follow_hidden_carry's premise), so a rest there is a pause, not
+    where it arrived.
 
     The mask is seen where it shows at least `min_area_fraction` of its
     frame-0 area; it stays put where its centroid moves less than

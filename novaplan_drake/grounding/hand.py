@@ -278,7 +278,8 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     smoothed = running_median3(hand_pixel_speeds(keypoints_px, valid))
     with np.errstate(invalid="ignore"):
         resting = smoothed < rest_fraction * moving_speed_px
-    # Steps first..k-1 are quiet: frames first..k.
+    # Quiet steps first..end-1: the hand holds still over frames
+    # first..end.
     rest = first_quiet_run(resting, start_frame, min_rest_steps,
                            moved_first)
     if rest is not None:
