@@ -2694,10 +2694,11 @@ def follow_hidden_carry(interval, visibility: np.ndarray, masks: np.ndarray,
     fallback: where it arrived; later, its fingers open, which moves the
     fingertips the hand flow follows). Either rest comes once the object
     or the hand has moved on from the old end: still there, it has not
-    yet arrived anywhere. (The withdrawal fallback can still end at the
-    old end: on assembly_jammed seed 9 a lying peg's tracks end as the
-    hand closes on it, the carrying speed is the grasp's, the lift reads
-    as the withdrawal, and the peg is let go before it is lifted.)
+    yet arrived anywhere. The withdrawal is the hand's last fast
+    stretch: where the tracks end as the hand closes on the object (a
+    lying peg on assembly_jammed seed 9), the carrying speed is the
+    grasp's and the lift is fast too; taken as the withdrawal, it had
+    let the peg go before it was lifted.
     `release_hidden` when the object's mask there is smaller than
     `reanchor_tail_max_area_fraction` of its frame-0 mask (it is not in
     view to anchor the release on).

@@ -683,6 +683,14 @@ def test_follow_hidden_carry_runs_to_where_the_hand_stops():
     visibility, masks, track = _carry_into_a_box(steps=closes_then_carries)
     assert follow_hidden_carry((1, 7), visibility, masks, track,
                                config) == ((1, 12), True)
+    # Tracks that end as the hand closes on the object (5-6 px/frame):
+    # the lift and the carry (25) are faster than the withdrawal's
+    # threshold too; the object is let go where the hand slows between
+    # them and its leaving (40), not where the tracks end.
+    grasp_then_carry = (0, 6, 5, 6, 5, 6, 5, 6, 25, 25, 25, 9, 8, 40)
+    visibility, masks, track = _carry_into_a_box(steps=grasp_then_carry)
+    assert follow_hidden_carry((1, 7), visibility, masks, track,
+                               config) == ((1, 11), True)
     with pytest.raises(ValueError, match="hand_rest_speed_fraction"):
         FlowGroundingConfig(hand_rest_speed_fraction=0.0)
     with pytest.raises(ValueError, match="hand_withdraw_speed_factor"):

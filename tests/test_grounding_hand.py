@@ -396,6 +396,24 @@ def test_a_jittery_hand_rests_at_its_slowest_before_it_withdraws():
                         withdraw_factor=1.0)
 
 
+def test_a_hand_that_carries_faster_than_it_grasped_rests_before_it_leaves():
+    """Tracks that end at a grasp (5 px/frame) give a slow carrying
+    speed: the lift and the carry (20-25) are faster than the withdraw
+    factor too. The rest is the slowest step between them and the hand
+    leaving (40), where the object was put down, not before the lift;
+    a hand that never leaves after the carry has no rest there."""
+    speeds = [5, 5, 5, 20, 25, 25, 20, 9, 8, 7, 9, 40, 40, 40]
+    pixels = _resting_hand_pixels(speeds)
+    valid = np.ones(pixels.shape[0], dtype=bool)
+    # Running medians 9, 8, 8, 9 over steps 7-10: the first 8 is step 8.
+    assert hand_rest_after(pixels, valid, 3, moving_speed_px=5.0,
+                           withdraw_factor=2.0, moved_first=True) == (8, 11)
+    stays = _resting_hand_pixels(speeds[:11])
+    assert hand_rest_after(stays, np.ones(12, dtype=bool), 3,
+                           moving_speed_px=5.0, withdraw_factor=2.0,
+                           moved_first=True) is None
+
+
 def test_non_prehensile_prompted_contact_keeps_the_tip_on_the_surface():
     """A prompted index contact is anchored and pressed 2 mm into the push."""
     scene = _make_scene()

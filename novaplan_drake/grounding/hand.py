@@ -242,6 +242,18 @@ def first_quiet_run(quiet, start: int, min_steps: int,
     return None
 
 
+def true_runs(flags) -> list:
+    """(first, end) of each run of True steps (steps first..end-1)."""
+    runs = []
+    for k in np.flatnonzero(np.asarray(flags, dtype=bool)):
+        k = int(k)
+        if runs and runs[-1][1] == k:
+            runs[-1] = (runs[-1][0], k + 1)
+        else:
+            runs.append((k, k + 1))
+    return runs
+
+
 def hand_rest_after(keypoints_px, valid, start_frame: int, *,
                     moving_speed_px: float, rest_fraction: float = 0.5,
                     min_rest_steps: int = 2,
@@ -259,10 +271,13 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
 
     With `withdraw_factor`, a hand that never comes below the threshold
     (its estimator's jitter is as large, on a short, slow carry) rests
-    at its slowest step before it first moves faster than
-    withdraw_factor x `moving_speed_px` (it withdraws, faster than it
-    carried); `last` is the frame it moves off. None without such a
-    withdrawal. With `moved_first`, a rest that begins at `start_frame`
+    at its slowest step before it withdraws: before its last stretch
+    faster than withdraw_factor x `moving_speed_px` (the hand leaving,
+    faster than it carried) and after the stretch before that one, if
+    any (where `moving_speed_px` is a grasp's, the lift and the carry
+    are faster too; the hand rests between them, where it put the
+    object down). `last` is the frame it moves off. None without such
+    a stretch. With `moved_first`, a rest that begins at `start_frame`
     does not count (first_quiet_run): the hand rests once it has moved
     on from there.
     """
@@ -291,14 +306,17 @@ def hand_rest_after(keypoints_px, valid, start_frame: int, *,
     if start is None:
         return None
     with np.errstate(invalid="ignore"):
-        fast = np.flatnonzero(smoothed[start:]
-                              > withdraw_factor * moving_speed_px)
-    if fast.size == 0 or fast[0] == 0:
+        fast = smoothed[start:] > withdraw_factor * moving_speed_px
+    stretches = true_runs(fast)
+    if not stretches:
         return None
-    before = smoothed[start:start + fast[0]]
-    if not np.any(np.isfinite(before)):
+    withdrawal = stretches[-1][0]
+    after_previous = stretches[-2][1] if len(stretches) > 1 else 0
+    between = smoothed[start + after_previous:start + withdrawal]
+    if not np.any(np.isfinite(between)):
         return None
-    return start + int(np.nanargmin(before)), start + int(fast[0])
+    return (start + after_previous + int(np.nanargmin(between)),
+            start + withdrawal)
 
 
 # ---------------------------------------------------------------------------
