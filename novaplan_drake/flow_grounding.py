@@ -341,7 +341,9 @@ class FlowGroundingConfig:
     # its slowest before it withdraws faster than
     # `hand_withdraw_speed_factor` x its carrying speed (sorting seed 7:
     # the yellow block's tracks ran out as it was lifted, no rest was
-    # found, and it was let go in the air where they ended).
+    # found, and it was let go in the air where they ended); the
+    # withdrawal is its last stretch that fast (tracks that end at the
+    # grasp make the lift as fast: sorting seed 9).
     hand_follow_hidden_carry: bool = True
     hand_rest_speed_fraction: float = 0.5
     hand_withdraw_speed_factor: float = 2.0
