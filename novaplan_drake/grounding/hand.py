@@ -219,6 +219,18 @@ def first_moving_step(quiet, start: int) -> int | None:
     return None if moving.size == 0 else start + int(moving[0])
 
 
+def true_runs(flags) -> list:
+    """(first, end) of each run of True steps (steps first..end-1)."""
+    runs = []
+    for k in np.flatnonzero(np.asarray(flags, dtype=bool)):
+        k = int(k)
+        if runs and runs[-1][1] == k:
+            runs[-1] = (runs[-1][0], k + 1)
+        else:
+            runs.append((k, k + 1))
+    return runs
+
+
 def first_quiet_run(quiet, start: int, min_steps: int,
                     moved_first: bool = False):
     """(first, end) of the first run of at least `min_steps` True steps
@@ -230,28 +242,10 @@ def first_quiet_run(quiet, start: int, min_steps: int,
          else max(int(start), 0))
     if k is None:
         return None
-    while k < quiet.shape[0]:
-        if not quiet[k]:
-            k += 1
-            continue
-        first = k
-        while k < quiet.shape[0] and quiet[k]:
-            k += 1
-        if k - first >= min_steps:
-            return first, k
+    for first, end in true_runs(quiet[k:]):
+        if end - first >= min_steps:
+            return k + first, k + end
     return None
-
-
-def true_runs(flags) -> list:
-    """(first, end) of each run of True steps (steps first..end-1)."""
-    runs = []
-    for k in np.flatnonzero(np.asarray(flags, dtype=bool)):
-        k = int(k)
-        if runs and runs[-1][1] == k:
-            runs[-1] = (runs[-1][0], k + 1)
-        else:
-            runs.append((k, k + 1))
-    return runs
 
 
 def hand_rest_after(keypoints_px, valid, start_frame: int, *,
